@@ -1,0 +1,277 @@
+"""Control laws: beam angular velocity from image errors (paper Sections 3.6-3.8).
+
+All laws return ``omega`` (3,), the angular velocity of the *beam* in the steering-mirror
+frame ``m`` in rad/s, orthogonal to the beam ``m_z``; the beam then moves as
+``m_z_dot = omega x m_z`` (eq. 28). :meth:`servo.mirror.TipTiltGeometry.rates_from_omega`
+turns it into axis rates.
+
+Inputs are unit bearings ``x = K^-1 p / |K^-1 p|`` (eq. 7) in the camera frame. Bad shapes,
+non-finite values and zero vectors raise ValueError naming the argument.
+
+Monocular geodesic law: derivation (replaces the printed eq. 30, which does not converge)
+-------------------------------------------------------------------------------------
+With the pseudo-control of eq. (20), ``x_dot = zeta x x`` with ``zeta = lambda e_geo`` and
+``e_geo = x x x*`` (eq. 19), ``x`` slides along the great circle through ``x*``:
+``x_dot = lambda (x* - (x . x*) x)``, so the angle ``theta`` between them obeys
+``theta_dot = -lambda sin(theta)`` and a great circle projects to a straight image line.
+
+In the virtual scene (eqs. 17-18) the camera and the steering mirror look at the same
+virtual spot ``X_R``. Neglecting their separation against the depth (eq. 27's ``lambda' =
+lambda delta_c / delta_m``), the spot bearings are related by the fixed rotation
+``x = c_R_m m_z``. The beam moves as ``m_z_dot = omega x m_z`` (eq. 28), hence
+``x_dot = (c_R_m omega) x x``. Equating with ``zeta x x`` gives ``c_R_m omega = zeta`` up to a
+component along ``x`` that does not move ``x``:
+
+    omega = lambda' m_R_c e_geo,   with its component along m_z removed.
+
+(The printed eq. 30, ``omega = -lambda' e_geo x z``, makes omega orthogonal to the rotation
+axis it should be: the spot orbits the target instead of converging.)
+
+Stereo law (eqs. 31-38)
+-----------------------
+Epipolar constraint of camera ``c`` with the steering mirror seen as a camera of bearing
+``m_z`` (eq. 13): ``m_z^T F_c x_c = 0``. Its time derivative with ``m_z_dot = omega x m_z``:
+
+    omega . (m_z x F_c x_c) = -m_z^T F_c x_dot_c,      c = L, R,
+
+and ``omega . m_z = 0``: a 3x3 linear system (eq. 34 is its closed form). The desired image
+motions come from the geodesic errors (eqs. 35-38, mu = 0):
+``x_dot_c = -lambda x*_c x e_c = -lambda (x_c - (x_c . x*_c) x*_c)``.
+Only F_L, F_R and m_z enter: no pose, no depth, no auxiliary-mirror location.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "MonoGeodesicLaw",
+    "MonoLinearLaw",
+    "StereoEpipolarLaw",
+    "StereoLinearLaw",
+    "geodesic_error",
+]
+
+
+def _vec3(value: object, name: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric 3-vector") from exc
+    if arr.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,), got {arr.shape}")
+    n = math.sqrt(arr[0] * arr[0] + arr[1] * arr[1] + arr[2] * arr[2])
+    if not math.isfinite(n):
+        raise ValueError(f"{name} must be finite")
+    if n == 0.0:
+        raise ValueError(f"{name} must not be the zero vector")
+    return arr / n
+
+
+def _image_bearing(value: object, name: str) -> np.ndarray:
+    x = _vec3(value, name)
+    if x[2] <= 0.0:
+        raise ValueError(f"{name} must point in front of the camera (positive z)")
+    return x
+
+
+def _matrix3(value: object, name: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric 3x3 matrix") from exc
+    if arr.shape != (3, 3):
+        raise ValueError(f"{name} must have shape (3, 3), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    if not np.any(arr):
+        raise ValueError(f"{name} must not be zero")
+    return arr
+
+
+def _gain(value: object) -> float:
+    try:
+        g = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise ValueError("gain must be a number") from exc
+    if not (math.isfinite(g) and g > 0.0):
+        raise ValueError(f"gain must be positive and finite, got {value!r}")
+    return g
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross has a large fixed overhead for single 3-vectors; this is ~10x faster.
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def geodesic_error(x: np.ndarray, x_star: np.ndarray) -> np.ndarray:
+    """Geodesic error ``e_geo = x x x*`` (eqs. 19, 35): the axis of the shortest arc from ``x``
+    to ``x*`` scaled by the sine of its angle."""
+    return _cross(x, x_star)
+
+
+def _remove_along(omega: np.ndarray, z: np.ndarray) -> np.ndarray:
+    return omega - (omega @ z) * z
+
+
+def _solve_epipolar(
+    z: np.ndarray,
+    F_left: np.ndarray,
+    x_left: np.ndarray,
+    xdot_left: np.ndarray,
+    F_right: np.ndarray,
+    x_right: np.ndarray,
+    xdot_right: np.ndarray,
+) -> np.ndarray:
+    """omega (3,) from ``omega . (z x F_c x_c) = -z^T F_c xdot_c`` (c = L, R), ``omega . z = 0``.
+
+    Closed form by Cramer's rule (the rows' cross products), as in eq. (34).
+    """
+    a1 = _cross(z, F_left @ x_left)
+    a2 = _cross(z, F_right @ x_right)
+    b1 = -(z @ (F_left @ xdot_left))
+    b2 = -(z @ (F_right @ xdot_right))
+    a2xz = _cross(a2, z)
+    zxa1 = _cross(z, a1)
+    det = a1 @ a2xz
+    scale = math.sqrt((a1 @ a1) * (a2 @ a2))
+    if not abs(det) > 1e-9 * scale:
+        raise ValueError(
+            "epipolar geometry is degenerate here: the two epipolar constraints are parallel"
+        )
+    return (b1 * a2xz + b2 * zxa1) / det
+
+
+class MonoGeodesicLaw:
+    """Monocular geodesic law (eqs. 19-29, with the corrected eq. 30; see module docstring).
+
+    Parameters
+    ----------
+    gain : lambda' > 0 in 1/s: the exponential decay rate of the image error.
+    c_R_m : (3, 3) rotation from the steering-mirror frame to the camera frame; a rough
+        estimate is enough (identity when the camera and the beam look the same way).
+    """
+
+    def __init__(self, gain: float, c_R_m: np.ndarray | None = None) -> None:
+        self.gain = _gain(gain)
+        R = np.eye(3) if c_R_m is None else _matrix3(c_R_m, "c_R_m")
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError("c_R_m must be a rotation matrix")
+        self.c_R_m = R
+        self.m_R_c = R.T.copy()
+
+    def omega(self, x: np.ndarray, x_star: np.ndarray, m_z: np.ndarray) -> np.ndarray:
+        """Beam angular velocity (3,) in rad/s, mirror frame.
+
+        Parameters
+        ----------
+        x, x_star : (3,) current and desired unit bearings of the spot, camera frame.
+        m_z : (3,) unit beam direction, mirror frame.
+        """
+        x = _image_bearing(x, "x")
+        x_star = _image_bearing(x_star, "x_star")
+        z = _vec3(m_z, "m_z")
+        omega = self.gain * (self.m_R_c @ geodesic_error(x, x_star))
+        return _remove_along(omega, z)
+
+
+class StereoEpipolarLaw:
+    """Stereo ("trifocal") geodesic law, eqs. (31)-(38), from fundamental matrices only.
+
+    Parameters
+    ----------
+    F_left, F_right : (3, 3) fundamental matrices between the steering mirror and each camera
+        on unit bearings, ``m_z^T F_c x_c = 0`` (from :mod:`servo.calibration`).
+    gain : lambda > 0 in 1/s.
+    """
+
+    def __init__(self, F_left: np.ndarray, F_right: np.ndarray, gain: float) -> None:
+        self.F_left = _matrix3(F_left, "F_left")
+        self.F_right = _matrix3(F_right, "F_right")
+        self.gain = _gain(gain)
+
+    def omega(
+        self,
+        x_left: np.ndarray,
+        x_right: np.ndarray,
+        x_left_star: np.ndarray,
+        x_right_star: np.ndarray,
+        m_z: np.ndarray,
+    ) -> np.ndarray:
+        """Beam angular velocity (3,) in rad/s in the mirror frame.
+
+        The desired pair ``(x_left_star, x_right_star)`` must be epipolar-consistent (the two
+        images of one point), otherwise the two errors fight.
+        """
+        xl = _image_bearing(x_left, "x_left")
+        xr = _image_bearing(x_right, "x_right")
+        xls = _image_bearing(x_left_star, "x_left_star")
+        xrs = _image_bearing(x_right_star, "x_right_star")
+        z = _vec3(m_z, "m_z")
+        lam = self.gain
+        xdot_l = -lam * (xl - (xl @ xls) * xls)  # eq. (38), mu = 0
+        xdot_r = -lam * (xr - (xr @ xrs) * xrs)
+        return _solve_epipolar(z, self.F_left, xl, xdot_l, self.F_right, xr, xdot_r)
+
+
+def _normalised(x: np.ndarray) -> np.ndarray:
+    return x / x[2]
+
+
+class MonoLinearLaw:
+    """Baseline of the earlier work (ref. [9]): exponential decay of the *linear* error in
+    normalised image coordinates ``s = (x1/x3, x2/x3)``, ``s_dot = -lambda (s - s*)``.
+
+    Under ``x_dot = Omega x x`` with ``Omega = c_R_m omega``, ``s_dot = L Omega`` with
+    ``L = (1/x3) [I_2 | -s] (-[x]x)``; ``Omega`` is the least-norm solution.
+    """
+
+    def __init__(self, gain: float, c_R_m: np.ndarray | None = None) -> None:
+        self._geo = MonoGeodesicLaw(gain, c_R_m)
+        self.gain = self._geo.gain
+        self.c_R_m = self._geo.c_R_m
+
+    def omega(self, x: np.ndarray, x_star: np.ndarray, m_z: np.ndarray) -> np.ndarray:
+        x = _image_bearing(x, "x")
+        x_star = _image_bearing(x_star, "x_star")
+        z = _vec3(m_z, "m_z")
+        s = _normalised(x)
+        s_dot = -self.gain * (s[:2] - _normalised(x_star)[:2])
+        x_n = s  # the interaction matrix is homogeneous of degree 0 in x: use x3 = 1
+        L = np.array([[1.0, 0.0, -x_n[0]], [0.0, 1.0, -x_n[1]]]) @ np.array(
+            [[0.0, x_n[2], -x_n[1]], [-x_n[2], 0.0, x_n[0]], [x_n[1], -x_n[0], 0.0]]
+        )
+        Omega = L.T @ np.linalg.solve(L @ L.T, s_dot)
+        return _remove_along(self._geo.m_R_c @ Omega, z)
+
+
+class StereoLinearLaw:
+    """Baseline stereo law of ref. [9]: the same epipolar system as :class:`StereoEpipolarLaw`
+    driven by linear errors in normalised coordinates, ``x = (s, 1)``, ``x_dot = (-lambda (s -
+    s*), 0)``."""
+
+    def __init__(self, F_left: np.ndarray, F_right: np.ndarray, gain: float) -> None:
+        self.F_left = _matrix3(F_left, "F_left")
+        self.F_right = _matrix3(F_right, "F_right")
+        self.gain = _gain(gain)
+
+    def omega(
+        self,
+        x_left: np.ndarray,
+        x_right: np.ndarray,
+        x_left_star: np.ndarray,
+        x_right_star: np.ndarray,
+        m_z: np.ndarray,
+    ) -> np.ndarray:
+        sl = _normalised(_image_bearing(x_left, "x_left"))
+        sr = _normalised(_image_bearing(x_right, "x_right"))
+        sls = _normalised(_image_bearing(x_left_star, "x_left_star"))
+        srs = _normalised(_image_bearing(x_right_star, "x_right_star"))
+        z = _vec3(m_z, "m_z")
+        sdot_l = -self.gain * (sl - sls)  # third component is 0: s stays on the plane x3 = 1
+        sdot_r = -self.gain * (sr - srs)
+        return _solve_epipolar(z, self.F_left, sl, sdot_l, self.F_right, sr, sdot_r)

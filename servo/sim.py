@@ -1,0 +1,146 @@
+"""Simulated bench: rig + mirror driver + cameras, behind the same interface as hardware.
+
+The servo loop only calls :meth:`SimulatedBench.grab`, :attr:`SimulatedBench.driver`,
+:meth:`SimulatedBench.m_z` and :meth:`SimulatedBench.advance`; ground truth
+(:meth:`SimulatedBench.truth`) is for tests and figures only.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+
+from .calibration import Calibration, calibrate, calibration_angles
+from .detect import SpotDetector
+from .mirror import DriverConfig, SimulatedMirrorDriver
+from .render import CameraRenderer, RenderConfig
+from .rig import BeamTrace, Rig, SpotView, table2_rig
+
+__all__ = ["SimulatedBench"]
+
+
+class SimulatedBench:
+    """The paper's Table II bench in simulation.
+
+    Parameters
+    ----------
+    rig : the geometry (default :func:`servo.rig.table2_rig`).
+    render : image formation settings; ``None`` skips rendering (geometry-only runs, where
+        :meth:`grab` returns no images and :meth:`ideal_spots` gives exact pixels).
+    driver_config : the tip/tilt chain.
+    initial_rad : starting mirror angles.
+    """
+
+    def __init__(
+        self,
+        rig: Rig | None = None,
+        *,
+        render: RenderConfig | None = RenderConfig(),  # noqa: B008 (frozen dataclass)
+        driver_config: DriverConfig | None = None,
+        initial_rad: Sequence[float] = (0.0, 0.0),
+        surface: Literal["plane", "sphere"] = "plane",
+    ) -> None:
+        self.rig = rig if rig is not None else table2_rig(surface=surface)
+        self.driver = SimulatedMirrorDriver(driver_config or DriverConfig(),
+                                            tuple(float(a) for a in initial_rad))
+        self.render_config = render
+        self.renderers: dict[str, CameraRenderer] = {}
+        if render is not None:
+            self.renderers = {c: CameraRenderer(self.rig, c, render) for c in self.rig.cameras}
+        self.time_s = 0.0
+        self.occluded: set[str] = set()  # cameras whose view of the spot is blocked (tests)
+        self.laser_on = True
+
+    @property
+    def camera_names(self) -> list[str]:
+        return list(self.rig.cameras)
+
+    def intrinsics(self, camera: str) -> np.ndarray:
+        return self.rig.cameras[camera].K
+
+    def m_z(self) -> np.ndarray:
+        """Beam direction (3,) in the mirror frame from the driver's measured angles: the
+        steering mirror as a virtual camera (eq. 13) needs no sensor beyond the actuator."""
+        return self.rig.steering.beam_direction(self.driver.angles_rad)
+
+    def truth(self) -> tuple[BeamTrace, dict[str, SpotView]]:
+        """Ground-truth beam trace and spot views at the mirror's actual angles."""
+        return self.rig.spot_views(self.rig.steering.beam_direction(self.driver.angles_rad))
+
+    def ideal_spots(self) -> dict[str, np.ndarray | None]:
+        """Exact spot pixels per camera (None when not visible): a perfect detector."""
+        _, views = self.truth()
+        return {c: (v.uv_px if v.visible and c not in self.occluded and self.laser_on
+                    else None) for c, v in views.items()}
+
+    def grab(self) -> dict[str, np.ndarray]:
+        """One frame per camera at the current mirror position."""
+        if not self.renderers:
+            return {}
+        _, views = self.truth()
+        out = {}
+        for c, r in self.renderers.items():
+            show = self.laser_on and c not in self.occluded
+            out[c] = r.render(views[c] if show else None)
+        return out
+
+    def advance(self, dt_s: float) -> None:
+        self.driver.advance(dt_s)
+        self.time_s += dt_s
+
+    def settle(self, duration_s: float = 0.05, dt_s: float = 0.002) -> None:
+        for _ in range(int(round(duration_s / dt_s))):
+            self.advance(dt_s)
+
+    # -- weak calibration -------------------------------------------------------------------
+    def calibrate(
+        self,
+        *,
+        angles_rad: np.ndarray | None = None,
+        target_offsets_mm: Sequence[float] = (-4.0, 0.0, 4.0),
+        detector: SpotDetector | None = None,
+    ) -> Calibration:
+        """Weak calibration on this bench (:func:`servo.calibration.calibrate`): a flat target
+        placed where the tissue is, at several depths; spots found by the detector in
+        rendered images (or exactly, without rendering)."""
+        det = detector or SpotDetector()
+        benches: dict[float, SimulatedBench] = {}
+
+        def at_depth(offset: float) -> SimulatedBench:
+            if offset not in benches:
+                if offset == 0.0:
+                    benches[offset] = self
+                else:
+                    rig = copy.copy(self.rig)
+                    rig.tissue = self.rig.tissue.shifted(offset)
+                    benches[offset] = SimulatedBench(rig, render=self.render_config,
+                                                     driver_config=self.driver.config)
+            return benches[offset]
+
+        saved = self.driver.command_rad
+
+        def point_and_detect(q: np.ndarray, offset: float):
+            b = at_depth(offset)
+            b.driver.command_angles(q)
+            b.settle()
+            if b.renderers:
+                frames = b.grab()
+                seen = {}
+                for c, img in frames.items():
+                    det.reset()
+                    s = det.detect(img)
+                    seen[c] = None if s is None else np.array([s.u, s.v])
+            else:
+                seen = b.ideal_spots()
+            return b.m_z(), seen
+
+        cams = {c: self.intrinsics(c) for c in self.camera_names}
+        angles = calibration_angles() if angles_rad is None else angles_rad
+        cal = calibrate(point_and_detect, cams, angles_rad=angles,
+                        target_offsets_mm=target_offsets_mm)
+        self.driver.command_angles(saved)
+        self.settle()
+        return cal

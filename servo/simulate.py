@@ -1,0 +1,154 @@
+"""Section 4 scenario (Table II) from the command line, with figures like Figs. 8 and 9.
+
+    python -m servo.simulate --mode stereo --law geodesic --out out/sim [--json]
+
+Runs the rendered bench (images, detector, weak calibration, mirror driver) from a start
+spot to a desired spot, writes ``image_<camera>.png`` (trajectory), ``error.png`` (error
+vs time per camera, x and y), ``velocity.png`` (mirror velocity vs time) and
+``summary.json``; prints the summary (``--json``: only the JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .analysis import summarise_run
+from .loop import LoopConfig, ServoLoop, Telemetry
+from .render import RenderConfig
+from .sim import SimulatedBench
+
+__all__ = ["main", "run_scenario"]
+
+# Start and desired mirror angles (rad) of the default scenario: a ~200 px diagonal move.
+START_RAD = (0.035, -0.045)
+GOAL_RAD = (-0.030, 0.040)
+
+
+def run_scenario(
+    *,
+    mode: str = "stereo",
+    law: str = "geodesic",
+    gain: float = 10.0,
+    duration_s: float = 1.5,
+    start_rad: Sequence[float] = START_RAD,
+    goal_rad: Sequence[float] = GOAL_RAD,
+    render: bool = True,
+    surface: str = "plane",
+) -> tuple[list[Telemetry], dict, SimulatedBench]:
+    """Calibrate, then servo from ``start_rad`` to the spot seen at ``goal_rad``."""
+    rc = RenderConfig() if render else None
+    bench = SimulatedBench(render=rc, initial_rad=start_rad, surface=surface)
+    cal = bench.calibrate()
+    # The desired spot: where the laser would be at goal_rad (as a surgeon's click would be).
+    probe = SimulatedBench(bench.rig, render=None, initial_rad=goal_rad)
+    target = probe.ideal_spots()
+    cfg = LoopConfig(mode=mode, law=law, gain=gain)
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal, config=cfg)
+    if any(target[c] is None for c in cfg.cameras):
+        raise ValueError("goal_rad puts the spot where a camera cannot see it")
+    loop.set_target({c: target[c] for c in cfg.cameras})
+    loop.start()
+    tel = loop.run(int(round(duration_s / cfg.period_s)))
+    summary = summarise_run(tel, gain)
+    summary.update({"law": law, "period_s": cfg.period_s, "rendered": render,
+                    "calibration_rms_px": {c: cc.residual_rms_px
+                                           for c, cc in cal.cameras.items()}})
+    return tel, summary, bench
+
+
+def write_figures(tel: Sequence[Telemetry], bench: SimulatedBench, out: Path) -> list[Path]:
+    """PNG figures like the paper's Figs. 8-9."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    t = np.array([r.t_s for r in tel])
+    cams = list(tel[0].spots)
+    frames = bench.grab()
+    for c in cams:
+        traj = np.array([r.spots[c] if r.spots[c] else (np.nan, np.nan) for r in tel])
+        goal = tel[0].targets[c]
+        fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=100)
+        if c in frames:
+            ax.imshow(frames[c][..., ::-1], extent=(-0.5, 639.5, 479.5, -0.5))
+        ax.plot(traj[:, 0], traj[:, 1], "b-", lw=1.5, label="spot trajectory")
+        ax.plot(*traj[0], "*", color="orange", ms=12, label="initial")
+        ax.plot(*goal, "r+", ms=14, mew=2, label="desired")
+        ax.set_xlim(-0.5, 639.5)
+        ax.set_ylim(479.5, -0.5)
+        ax.set_title(f"{c} image")
+        ax.legend(loc="lower right", fontsize=8)
+        p = out / f"image_{c}.png"
+        fig.savefig(p, bbox_inches="tight")
+        plt.close(fig)
+        written.append(p)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    for c in cams:
+        e = np.array([r.errors_px[c] if r.errors_px[c] else (np.nan, np.nan) for r in tel])
+        ax.plot(t, e[:, 0], label=f"{c} x")
+        ax.plot(t, e[:, 1], "--", label=f"{c} y")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("error (px)")
+    ax.set_title("Error versus time")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    written.append(out / "error.png")
+    fig.savefig(written[-1], bbox_inches="tight")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    w = np.array([r.omega_rad_s for r in tel])
+    for k, name in enumerate("xyz"):
+        ax.plot(t, w[:, k], label=f"omega_{name}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("beam angular velocity (rad/s)")
+    ax.set_title("Mirror velocity")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    written.append(out / "velocity.png")
+    fig.savefig(written[-1], bbox_inches="tight")
+    plt.close(fig)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m servo.simulate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mode", choices=["mono", "stereo"], default="stereo")
+    ap.add_argument("--law", choices=["geodesic", "linear"], default="geodesic")
+    ap.add_argument("--gain", type=float, default=10.0, help="lambda in 1/s (default 10)")
+    ap.add_argument("--duration", type=float, default=1.5, help="simulated seconds")
+    ap.add_argument("--surface", choices=["plane", "sphere"], default="plane")
+    ap.add_argument("--no-render", action="store_true",
+                    help="geometry only: exact spot pixels instead of images + detector")
+    ap.add_argument("--out", type=Path, required=True, help="folder for figures + summary")
+    ap.add_argument("--json", action="store_true", help="print only the JSON summary")
+    args = ap.parse_args(argv)
+    if not (args.gain > 0 and np.isfinite(args.gain)):
+        ap.error("--gain must be positive")
+    if not (args.duration > 0 and np.isfinite(args.duration)):
+        ap.error("--duration must be positive")
+    tel, summary, bench = run_scenario(mode=args.mode, law=args.law, gain=args.gain,
+                                       duration_s=args.duration, render=not args.no_render,
+                                       surface=args.surface)
+    figs = write_figures(tel, bench, args.out)
+    summary["figures"] = [str(p) for p in figs]
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(json.dumps(summary, indent=2))
+        print(f"figures written to {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
