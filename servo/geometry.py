@@ -13,6 +13,8 @@ Conventions
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -55,6 +57,11 @@ def check_vector(value: object, name: str, *, size: int = 3, nonzero: bool = Fal
 def unit(v: np.ndarray, name: str = "v") -> np.ndarray:
     """Normalise a vector (or the last axis of an array of vectors); ValueError on zero."""
     v = np.asarray(v, dtype=float)
+    if v.ndim == 1:  # fast path: the loop normalises single vectors many times per period
+        n1 = math.sqrt(float(v @ v))
+        if n1 == 0.0 or not math.isfinite(n1):
+            raise ValueError(f"{name} must be finite and non-zero")
+        return v / n1
     norm = np.linalg.norm(v, axis=-1, keepdims=True)
     if np.any(norm == 0) or not np.all(np.isfinite(norm)):
         raise ValueError(f"{name} must be finite and non-zero")

@@ -105,3 +105,60 @@ class PathGoal:
 
     def finished(self, t_rel_s: float) -> bool:
         return t_rel_s >= self.duration_s
+
+
+def _project_on_line(line: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    a, b, c = line
+    d = a * uv[0] + b * uv[1] + c
+    return np.array([uv[0] - d * a, uv[1] - d * b])
+
+
+@dataclass
+class LeadGoal:
+    """A goal set in one (lead) camera, with the follower camera's desired spot refined by
+    the laser itself so the pair stays epipolar-consistent.
+
+    Far from the goal the follower aims at its stereo match (``inner``'s follower pixels, from
+    :func:`servo.matching.match_along_epipolar`), which keeps both image paths straight. Once
+    the lead error is under ``refine_px`` the follower's desired pixel becomes the projection
+    of its current spot onto the epipolar line (``F_lead_follower``) of the lead's desired
+    pixel: that asks only that the spot lie on the lead's line of sight, which is what "the
+    same 3D point" means. A match error along the line (a depth error) then cannot leave the
+    two images fighting, and both errors vanish when the lead error does.
+
+    Parameters
+    ----------
+    inner : goal with pixels for both cameras (``PointGoal`` or ``PathGoal``); the follower's
+        are the stereo matches.
+    lead, follower : camera names.
+    F_lead_follower : (3, 3), ``p_follower^T F p_lead = 0``, pixels.
+    refine_px : lead error under which the follower target is refined.
+    """
+
+    inner: PointGoal | PathGoal
+    lead: str
+    follower: str
+    F_lead_follower: np.ndarray
+    refine_px: float = 3.0
+    cameras: tuple[str, ...] = field(init=False)
+
+    def __post_init__(self) -> None:
+        missing = {self.lead, self.follower} - set(self.inner.cameras)
+        if missing:
+            raise ValueError(f"inner goal has no pixels for camera(s) {sorted(missing)}")
+        self.cameras = (self.lead, self.follower)
+
+    def desired(self, t_rel_s: float, spots: dict[str, np.ndarray | None]
+                ) -> dict[str, np.ndarray]:
+        want = self.inner.desired(t_rel_s, spots)
+        lead_px, follow = want[self.lead], want[self.follower]
+        lead_seen, seen = spots.get(self.lead), spots.get(self.follower)
+        if (lead_seen is not None and seen is not None
+                and np.hypot(*(np.asarray(lead_seen) - lead_px)) < self.refine_px):
+            line = self.F_lead_follower @ np.array([lead_px[0], lead_px[1], 1.0])
+            follow = _project_on_line(line / np.hypot(line[0], line[1]),
+                                      np.asarray(seen, float))
+        return {self.lead: lead_px, self.follower: follow}
+
+    def finished(self, t_rel_s: float) -> bool:
+        return self.inner.finished(t_rel_s)

@@ -19,7 +19,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from .geometry import check_vector, rotation_about_axis, unit
+from .geometry import check_vector, skew, unit
 
 __all__ = [
     "DriverConfig",
@@ -28,6 +28,12 @@ __all__ = [
     "SimulatedMirrorDriver",
     "TipTiltGeometry",
 ]
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
 class TipTiltGeometry:
@@ -68,47 +74,67 @@ class TipTiltGeometry:
         # Mirror frame m: a "virtual camera" looking along the rest beam, rows along m_y_hint.
         mx = unit(np.cross(np.asarray(m_y_hint, float), w_rest), "m_y_hint x rest_beam")
         self.w_R_m = np.column_stack([mx, np.cross(w_rest, mx), w_rest])
+        self.m_R_w = self.w_R_m.T.copy()
+        self._I = np.eye(3)
+        self._k_tip = skew(self.w_axis_tip)
+        self._k_tip2 = self._k_tip @ self._k_tip
+        self._k_tilt = skew(self.w_axis_tilt)
+        self._k_tilt2 = self._k_tilt @ self._k_tilt
+
+    def _rotations(self, angles_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # Rodrigues with the axes' cross-product matrices precomputed: this runs every period.
+        a, b = float(angles_rad[0]), float(angles_rad[1])
+        R_tip = self._I + math.sin(a) * self._k_tip + (1.0 - math.cos(a)) * self._k_tip2
+        R_tilt = self._I + math.sin(b) * self._k_tilt + (1.0 - math.cos(b)) * self._k_tilt2
+        return R_tip, R_tilt
 
     def w_normal(self, angles_rad: np.ndarray) -> np.ndarray:
         """Mirror normal (3,) in the world frame for angles (tip, tilt)."""
-        a, b = angles_rad
-        return rotation_about_axis(self.w_axis_tip, a) @ (
-            rotation_about_axis(self.w_axis_tilt, b) @ self.w_n0
-        )
+        R_tip, R_tilt = self._rotations(angles_rad)
+        return R_tip @ (R_tilt @ self.w_n0)
 
     def beam_direction(self, angles_rad: np.ndarray) -> np.ndarray:
         """Unit beam direction ``m_z`` (3,) in the mirror frame for angles (tip, tilt) in rad."""
         n = self.w_normal(angles_rad)
         d = self.w_incoming
-        return self.w_R_m.T @ (d - 2.0 * (d @ n) * n)
+        return self.m_R_w @ (d - 2.0 * (d @ n) * n)
 
-    def jacobian(self, angles_rad: np.ndarray) -> np.ndarray:
-        """``d m_z / d(tip, tilt)`` (3, 2), exact.
+    def beam_and_jacobian(self, angles_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``m_z`` (3,) and ``d m_z / d(tip, tilt)`` (3, 2), exact.
 
         With ``n`` rotated by ``dn = axis x n da``, the beam changes by
         ``dz = -2 ((d . dn) n + (d . n) dn)``.
         """
-        a, b = angles_rad
-        R_tip = rotation_about_axis(self.w_axis_tip, a)
-        n = R_tip @ (rotation_about_axis(self.w_axis_tilt, b) @ self.w_n0)
+        R_tip, R_tilt = self._rotations(angles_rad)
+        n = R_tip @ (R_tilt @ self.w_n0)
         d = self.w_incoming
-        cols = []
-        for axis in (self.w_axis_tip, R_tip @ self.w_axis_tilt):
-            dn = np.cross(axis, n)
-            cols.append(-2.0 * ((d @ dn) * n + (d @ n) * dn))
-        return self.w_R_m.T @ np.column_stack(cols)
+        dn_ = d @ n
+        z = self.m_R_w @ (d - 2.0 * dn_ * n)
+        tilt_axis = R_tip @ self.w_axis_tilt
+        J = np.empty((3, 2))
+        for k, axis in enumerate((self.w_axis_tip, tilt_axis)):
+            dn = _cross3(axis, n)
+            J[:, k] = -2.0 * ((d @ dn) * n + dn_ * dn)
+        return z, self.m_R_w @ J
+
+    def jacobian(self, angles_rad: np.ndarray) -> np.ndarray:
+        """``d m_z / d(tip, tilt)`` (3, 2), exact (see :meth:`beam_and_jacobian`)."""
+        return self.beam_and_jacobian(angles_rad)[1]
 
     def rates_from_omega(self, omega_m: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
         """Axis rates (2,) in rad/s that realise the beam angular velocity ``omega_m`` (3,).
 
         The beam moves as ``m_z_dot = omega x m_z`` (eq. 28); the two axis rates are the
-        least-squares solution of ``J q_dot = omega x m_z``. The component of omega along
-        ``m_z`` spins the beam about itself and is not realisable (nor needed).
+        least-squares solution of ``J q_dot = omega x m_z`` (normal equations, 2x2). The
+        component of omega along ``m_z`` spins the beam about itself and is not realisable
+        (nor needed).
         """
-        z = self.beam_direction(angles_rad)
-        J = self.jacobian(angles_rad)
-        q_dot, *_ = np.linalg.lstsq(J, np.cross(omega_m, z), rcond=None)
-        return q_dot
+        z, J = self.beam_and_jacobian(angles_rad)
+        zdot = _cross3(np.asarray(omega_m, float), z)
+        a, b, c = J[:, 0] @ J[:, 0], J[:, 0] @ J[:, 1], J[:, 1] @ J[:, 1]
+        r0, r1 = J[:, 0] @ zdot, J[:, 1] @ zdot
+        det = a * c - b * b
+        return np.array([(c * r0 - b * r1) / det, (a * r1 - b * r0) / det])
 
     def angles_for_direction(self, m_z_target: np.ndarray, *, iterations: int = 20) -> np.ndarray:
         """Angles (2,) that point the beam along ``m_z_target`` (Gauss-Newton); ValueError when

@@ -123,16 +123,11 @@ class AuxMirror:
         s = check_vector(self.axis_s, "axis_s", nonzero=True)
         self.axis_s = unit(s - (s @ self.normal) * self.normal, "axis_s")
         self.axis_t = np.cross(self.normal, self.axis_s)
-
-    @property
-    def d_mm(self) -> float:
-        """Plane offset: the mirror plane is ``normal . X = d_mm``."""
-        return float(self.normal @ self.centre_mm)
-
-    @property
-    def w_D(self) -> np.ndarray:
-        """Reflection matrix of the mirror plane in the world frame, eq. (2)."""
-        return reflection_matrix(self.normal, self.d_mm)
+        #: Plane offset: the mirror plane is ``normal . X = d_mm``.
+        self.d_mm = float(self.normal @ self.centre_mm)
+        #: Reflection matrix of the mirror plane in the world frame, eq. (2). The mirror is
+        #: fixed during surgery (paper Section 2.1): make a new AuxMirror to move it.
+        self.w_D = reflection_matrix(self.normal, self.d_mm)
 
     def intersect(self, origins_mm: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ray parameters (N,) where rays meet the reflecting face, and a mask (N,) of hits

@@ -1,0 +1,185 @@
+"""Benchmarks of the servo engine; prints one JSON object.
+
+    python -m servo.bench [--quick]
+
+Measures on this machine: control-law time per call (mono, stereo), spot detection time
+per 640x480 frame (full frame and ROI), render time per frame, the whole simulated stereo
+loop rate (render + detect + control + actuate), the hardware-relevant budget (detect +
+control + actuate for a stereo pair, without rendering), and detection accuracy against
+ground truth on rendered frames with noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from .control import MonoGeodesicLaw, StereoEpipolarLaw
+from .detect import SpotDetector
+from .geometry import pixels2bearings
+from .loop import LoopConfig, ServoLoop
+from .render import RenderConfig
+from .sim import SimulatedBench
+
+__all__ = ["main", "run_benchmarks"]
+
+
+def _time_per_call_s(fn: Callable[[], object], *, n: int, repeats: int = 5) -> float:
+    """Best-of-``repeats`` mean time of ``fn`` over ``n`` calls (best-of filters out the
+    other core's noise on a shared 2-core machine)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def _us(s: float) -> float:
+    return round(s * 1e6, 2)
+
+
+def _random_visible_views(bench: SimulatedBench, rng: np.random.Generator, n: int):
+    out = []
+    while len(out) < n:
+        q = rng.uniform(-0.07, 0.07, 2)
+        _, views = bench.rig.spot_views(bench.rig.steering.beam_direction(q))
+        if all(v.visible for v in views.values()):
+            out.append(views)
+    return out
+
+
+def bench_control(bench: SimulatedBench, cal, n: int) -> dict:
+    K = bench.intrinsics("left")
+    _, v = bench.rig.spot_views(bench.rig.steering.beam_direction(np.array([0.02, -0.01])))
+    xl = pixels2bearings(K, v["left"].uv_px)
+    xr = pixels2bearings(K, v["right"].uv_px)
+    xls, xrs = xl + [0.01, 0.0, 0.0], xr + [0.01, 0.0, 0.0]
+    z = bench.m_z()
+    mono = MonoGeodesicLaw(10.0, cal.cameras["left"].c_R_m)
+    stereo = StereoEpipolarLaw(cal.F("left"), cal.F("right"), 10.0)
+    kin = bench.rig.steering
+    q = np.array([0.02, -0.01])
+    w = stereo.omega(xl, xr, xls, xrs, z)
+    return {
+        "mono_geodesic_us": _us(_time_per_call_s(lambda: mono.omega(xl, xls, z), n=n)),
+        "stereo_epipolar_us": _us(_time_per_call_s(
+            lambda: stereo.omega(xl, xr, xls, xrs, z), n=n)),
+        "omega_to_axis_rates_us": _us(_time_per_call_s(lambda: kin.rates_from_omega(w, q),
+                                                       n=n)),
+    }
+
+
+def bench_detection(bench: SimulatedBench, rng: np.random.Generator, n_frames: int) -> dict:
+    views = _random_visible_views(bench, rng, n_frames)
+    r = bench.renderers["left"]
+    frames = [r.render(v["left"]) for v in views]
+    truth = np.array([v["left"].uv_px for v in views])
+    det = SpotDetector()
+    errs = []
+    for img, uv in zip(frames, truth, strict=True):
+        s = det.detect_full(img)
+        errs.append(np.inf if s is None else float(np.hypot(s.u - uv[0], s.v - uv[1])))
+    errs_a = np.array(errs)
+    empty = r.render(None)
+    false = sum(SpotDetector().detect(r.render(None)) is not None for _ in range(50))
+    i = iter(range(10**9))
+    full = _time_per_call_s(lambda: det.detect_full(frames[next(i) % len(frames)]),
+                            n=len(frames))
+    u0, v0 = truth[0]
+    roi = _time_per_call_s(lambda: det.detect_roi(frames[0], u0, v0), n=500)
+    gray = [img[:, :, 1].copy() for img in frames]
+    j = iter(range(10**9))
+    full_gray = _time_per_call_s(lambda: det.detect_full(gray[next(j) % len(gray)]),
+                                 n=len(gray))
+    del empty
+    return {
+        "full_frame_bgr_ms": round(full * 1e3, 4),
+        "full_frame_gray_ms": round(full_gray * 1e3, 4),
+        "roi_ms": round(roi * 1e3, 4),
+        "accuracy_frames": int(len(errs_a)),
+        "accuracy_median_px": round(float(np.median(errs_a)), 4),
+        "accuracy_p99_px": round(float(np.percentile(errs_a, 99)), 4),
+        "accuracy_max_px": round(float(np.max(errs_a)), 4),
+        "missed_spots": int(np.sum(~np.isfinite(errs_a))),
+        "false_spots_on_50_empty_frames": int(false),
+    }
+
+
+def bench_render(bench: SimulatedBench, rng: np.random.Generator) -> dict:
+    views = _random_visible_views(bench, rng, 1)[0]
+    r = bench.renderers["left"]
+    return {"render_frame_ms": round(_time_per_call_s(lambda: r.render(views["left"]),
+                                                      n=300) * 1e3, 4)}
+
+
+def bench_loop(bench: SimulatedBench, cal, n_steps: int) -> dict:
+    """Rate of the whole simulated stereo loop, and the per-pair hardware budget (detect +
+    control + actuate, i.e. everything but rendering and the simulator's ray tracing)."""
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal,
+                     config=LoopConfig(mode="stereo"))
+    far = SimulatedBench(bench.rig, render=None, initial_rad=(-0.05, 0.05)).ideal_spots()
+    near = SimulatedBench(bench.rig, render=None, initial_rad=(0.05, -0.05)).ideal_spots()
+    loop.start()
+    budget = []
+    t0 = time.perf_counter()
+    for k in range(n_steps):
+        if k % 400 == 0:  # keep the spot moving so tracking is exercised
+            loop.set_target(far if (k // 400) % 2 == 0 else near)
+        t_a = time.perf_counter()
+        tel = loop.step()
+        t_b = time.perf_counter()
+        # Remove what a hardware loop does not do: render frames and ray trace the bench.
+        budget.append((t_b - t_a, tel.detect_s, tel.control_s))
+    wall = time.perf_counter() - t0
+    # detect_s covers grab (render + ray trace) + detection; time detection alone:
+    frames = bench.grab()
+    dets = {c: SpotDetector() for c in frames}
+    for c, img in frames.items():
+        dets[c].detect(img)
+    det_pair = _time_per_call_s(lambda: [dets[c].detect(img) for c, img in frames.items()],
+                                n=300)
+    control = float(np.median([b[2] for b in budget]))
+    return {
+        "stereo_loop_iterations_per_s": round(n_steps / wall, 1),
+        "stereo_loop_period_ms": round(wall / n_steps * 1e3, 4),
+        "detect_pair_roi_ms": round(det_pair * 1e3, 4),
+        "control_and_actuate_ms": round(control * 1e3, 4),
+        "hardware_budget_detect_control_actuate_ms": round((det_pair + control) * 1e3, 4),
+    }
+
+
+def run_benchmarks(*, quick: bool = False) -> dict:
+    rng = np.random.default_rng(2022)
+    bench = SimulatedBench(render=RenderConfig(specular=True))
+    cal = bench.calibrate()
+    out = {
+        "machine": {"python": platform.python_version(), "processor": platform.machine(),
+                    "cpus": __import__("os").cpu_count()},
+        "control": bench_control(bench, cal, 2000 if quick else 20000),
+        "detection": bench_detection(bench, rng, 100 if quick else 1000),
+        "render": bench_render(bench, rng),
+        "loop": bench_loop(bench, cal, 600 if quick else 4000),
+        "calibration_rms_px": {c: round(cc.residual_rms_px, 4) for c, cc in
+                               cal.cameras.items()},
+    }
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m servo.bench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (CI smoke run)")
+    args = ap.parse_args(argv)
+    print(json.dumps(run_benchmarks(quick=args.quick), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
