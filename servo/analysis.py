@@ -60,3 +60,45 @@ def summarise_run(tel: Sequence[Telemetry], gain: float, *, camera: str = "left"
         "gain_per_s": gain,
         "decay_rate_over_gain": rate / gain,
     }
+
+
+def distance_to_polyline_px(points_px: np.ndarray, path_px: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (N,) of each point (N, 2) to a polyline (M, 2), and the arc length (N,) of its
+    closest point along the polyline."""
+    p = np.asarray(points_px, float)[:, None, :]
+    a = np.asarray(path_px, float)[:-1][None]
+    b = np.asarray(path_px, float)[1:][None]
+    ab = b - a
+    L2 = np.maximum((ab**2).sum(-1), 1e-12)
+    t = np.clip(((p - a) * ab).sum(-1) / L2, 0.0, 1.0)
+    closest = a + t[..., None] * ab
+    d = np.linalg.norm(p - closest, axis=-1)
+    k = np.argmin(d, axis=1)
+    seg_len = np.sqrt(L2[0])
+    s0 = np.concatenate([[0.0], np.cumsum(seg_len)])[:-1]
+    rows = np.arange(len(k))
+    return d[rows, k], s0[k] + t[rows, k] * seg_len[k]
+
+
+def path_tracking_stats(t_s: np.ndarray, traj_px: np.ndarray, path_px: np.ndarray,
+                        speed_px_s: float) -> dict:
+    """Cross-track error and spot speed of a path-following run.
+
+    The speed is the slope of the arc-length progress against time over the middle 80 % of
+    the path (away from the start and end transients).
+    """
+    t = np.asarray(t_s, float)
+    d, s = distance_to_polyline_px(traj_px, path_px)
+    length = float(np.sum(np.linalg.norm(np.diff(path_px, axis=0), axis=1)))
+    mid = (s > 0.1 * length) & (s < 0.9 * length)
+    if mid.sum() < 5:
+        raise ValueError("too few samples along the path to measure the speed")
+    speed = float(np.polyfit(t[mid], s[mid], 1)[0])
+    return {
+        "cross_track_mean_px": float(d[mid].mean()),
+        "cross_track_max_px": float(d[mid].max()),
+        "speed_px_s": speed,
+        "speed_error_rel": abs(speed - speed_px_s) / speed_px_s,
+        "length_px": length,
+    }

@@ -17,6 +17,7 @@ import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -189,7 +190,7 @@ def calibration_angles(n_per_axis: int = 4, spread_rad: float = 0.05) -> np.ndar
 
 
 def calibrate(
-    point_and_detect: Callable[[np.ndarray, float], tuple[np.ndarray, dict[str, np.ndarray | None]]],
+    point_and_detect: Callable[[np.ndarray, float], tuple[np.ndarray, dict[str, Any]]],
     cameras: dict[str, np.ndarray],
     *,
     angles_rad: np.ndarray | None = None,

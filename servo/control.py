@@ -47,6 +47,7 @@ import math
 import numpy as np
 
 __all__ = [
+    "AdaptiveMonoGeodesicLaw",
     "MonoGeodesicLaw",
     "MonoLinearLaw",
     "StereoEpipolarLaw",
@@ -275,3 +276,65 @@ class StereoLinearLaw:
         sdot_l = -self.gain * (sl - sls)  # third component is 0: s stays on the plane x3 = 1
         sdot_r = -self.gain * (sr - srs)
         return _solve_epipolar(z, self.F_left, sl, sdot_l, self.F_right, sr, sdot_r)
+
+
+def _tangent_basis(v: np.ndarray) -> np.ndarray:
+    """Two unit vectors (2, 3) spanning the plane orthogonal to the unit vector ``v``."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(v[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = _cross(v, a)
+    e1 /= math.sqrt(e1 @ e1)
+    return np.stack([e1, _cross(v, e1)])
+
+
+class AdaptiveMonoGeodesicLaw:
+    """Monocular geodesic law with the image Jacobian estimated on line (Broyden).
+
+    :class:`MonoGeodesicLaw` assumes ``x = c_R_m m_z`` (camera at the pivot). With the
+    camera a few mm from the pivot and a tilted tissue, the spot also slides along the
+    camera's epipolar line as its depth changes; that term is the ``k x`` of eq. (23), which
+    the paper suggests "to estimate and compensate for the surface shape". Here the 2x2 map
+    ``A`` from beam motion to image motion (both in tangent planes of their unit spheres) is
+    started at the rotation model ``c_R_m`` and refined each period from the measured beam
+    motion ``dz`` and spot motion ``dx``: ``A += (dx - A dz) dz^T / |dz|^2`` (only when the
+    beam moved more than ``min_step_rad``, so detection noise does not drive it). The
+    desired image motion is that of eq. (20), ``x_dot = lambda (x* - (x . x*) x)``, and
+    ``omega = m_z x m_z_dot`` with ``m_z_dot = A^-1 x_dot``.
+
+    Same interface as :class:`MonoGeodesicLaw`; call :meth:`reset` when the geometry changes.
+    """
+
+    def __init__(self, gain: float, c_R_m: np.ndarray | None = None, *,
+                 min_step_rad: float = 1e-3) -> None:
+        self._base = MonoGeodesicLaw(gain, c_R_m)
+        self.gain = self._base.gain
+        self.c_R_m = self._base.c_R_m
+        if not (math.isfinite(min_step_rad) and min_step_rad > 0):
+            raise ValueError("min_step_rad must be positive and finite")
+        self.min_step_rad = float(min_step_rad)
+        self.reset()
+
+    def reset(self) -> None:
+        self.A: np.ndarray | None = None
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+
+    def omega(self, x: np.ndarray, x_star: np.ndarray, m_z: np.ndarray) -> np.ndarray:
+        x = _image_bearing(x, "x")
+        x_star = _image_bearing(x_star, "x_star")
+        z = _vec3(m_z, "m_z")
+        Bx, Bz = _tangent_basis(x), _tangent_basis(z)
+        if self.A is None:
+            self.A = Bx @ self.c_R_m @ Bz.T
+        elif self._prev is not None:
+            xp, zp = self._prev
+            dz = Bz @ (z - zp)
+            n2 = dz @ dz
+            if n2 > self.min_step_rad**2:
+                dx = Bx @ (x - xp)
+                A_new = self.A + np.outer(dx - self.A @ dz, dz) / n2
+                if abs(np.linalg.det(A_new)) > 0.25:  # a glitch must not make A singular
+                    self.A = A_new
+        if self._prev is None or np.linalg.norm(Bz @ (z - self._prev[1])) > self.min_step_rad:
+            self._prev = (x, z)
+        x_dot = self.gain * (x_star - (x @ x_star) * x)
+        z_dot = Bz.T @ np.linalg.solve(self.A, Bx @ x_dot)
+        return _cross(z, z_dot)

@@ -19,7 +19,13 @@ from typing import Literal, Protocol
 import numpy as np
 
 from .calibration import Calibration
-from .control import MonoGeodesicLaw, MonoLinearLaw, StereoEpipolarLaw, StereoLinearLaw
+from .control import (
+    AdaptiveMonoGeodesicLaw,
+    MonoGeodesicLaw,
+    MonoLinearLaw,
+    StereoEpipolarLaw,
+    StereoLinearLaw,
+)
 from .detect import Spot, SpotDetector
 from .geometry import pixels2bearings
 from .goals import Goal, PointGoal
@@ -54,7 +60,10 @@ class Bench(Protocol):
 @dataclass(frozen=True)
 class LoopConfig:
     """Loop settings. ``tolerance_px``: a goal is reached when every camera's error stays
-    under it for ``settle_iterations`` consecutive periods."""
+    under it for ``settle_iterations`` consecutive periods. ``mono_jacobian``: the mono
+    geodesic law's image model, ``"adaptive"`` (:class:`AdaptiveMonoGeodesicLaw`, straight
+    image paths despite the camera-pivot parallax) or ``"rotation"`` (the paper's
+    :class:`MonoGeodesicLaw`)."""
 
     mode: Mode = "stereo"
     law: LawName = "geodesic"
@@ -62,8 +71,12 @@ class LoopConfig:
     tolerance_px: float = 0.2
     settle_iterations: int = 10
     period_s: float = 0.002
+    mono_jacobian: Literal["adaptive", "rotation"] = "adaptive"
 
     def __post_init__(self) -> None:
+        if self.mono_jacobian not in ("adaptive", "rotation"):
+            raise ValueError(f"mono_jacobian must be 'adaptive' or 'rotation', got "
+                             f"{self.mono_jacobian!r}")
         if self.mode not in MODE_CAMERAS:
             raise ValueError(f"mode must be 'mono' or 'stereo', got {self.mode!r}")
         if self.law not in ("geodesic", "linear"):
@@ -176,14 +189,18 @@ class ServoLoop:
         c_R_m = None
         if self.calibration is not None and "left" in self.calibration.cameras:
             c_R_m = self.calibration.cameras["left"].c_R_m
-        cls = MonoGeodesicLaw if cfg.law == "geodesic" else MonoLinearLaw
-        return cls(cfg.gain, c_R_m)
+        if cfg.law == "linear":
+            return MonoLinearLaw(cfg.gain, c_R_m)
+        if cfg.mono_jacobian == "adaptive":
+            return AdaptiveMonoGeodesicLaw(cfg.gain, c_R_m)
+        return MonoGeodesicLaw(cfg.gain, c_R_m)
 
     def configure(self, **changes) -> LoopConfig:
         """Change mode / law / gain / tolerance_px / settle_iterations (validated; nothing
         changes when a value is bad). Changing the mode clears the goals (their pixels are per
         camera) and holds the mirror."""
-        unknown = set(changes) - {"mode", "law", "gain", "tolerance_px", "settle_iterations"}
+        unknown = set(changes) - {"mode", "law", "gain", "tolerance_px", "settle_iterations",
+                                  "mono_jacobian"}
         if unknown:
             raise ValueError(f"unknown setting(s): {sorted(unknown)}")
         new = replace(self.config, **changes)

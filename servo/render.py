@@ -8,9 +8,8 @@ fresh noise. That keeps a stereo frame pair well under a millisecond.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import zlib
+from dataclasses import dataclass
 
 import cv2
 import numpy as np

@@ -168,7 +168,8 @@ class LaserSource:
     rayleigh_mm: float = 15.0
 
     def radius_mm(self, path_mm: float) -> float:
-        return self.waist_mm * float(np.hypot(1.0, (path_mm - self.waist_path_mm) / self.rayleigh_mm))
+        defocus = (path_mm - self.waist_path_mm) / self.rayleigh_mm
+        return self.waist_mm * float(np.hypot(1.0, defocus))
 
 
 @dataclass(frozen=True)

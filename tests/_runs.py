@@ -23,9 +23,10 @@ def random_move(rig, rng, *, min_px=20.0, max_px=1e9, limit_rad=0.07):
             return q0, st
 
 
-def closed_loop(rig, calibration, q0, target, *, mode, law, gain=10.0, seconds=1.6):
+def closed_loop(rig, calibration, q0, target, *, mode, law, gain=10.0, seconds=1.6,
+                mono_jacobian="adaptive"):
     bench = SimulatedBench(rig, render=None, initial_rad=q0)
-    cfg = LoopConfig(mode=mode, law=law, gain=gain)
+    cfg = LoopConfig(mode=mode, law=law, gain=gain, mono_jacobian=mono_jacobian)
     loop = ServoLoop(bench, rig.steering, calibration=calibration, config=cfg)
     loop.set_target({c: target[c] for c in cfg.cameras})
     loop.start()

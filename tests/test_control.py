@@ -11,7 +11,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from servo.calibration import Calibration, CameraCalibration, fundamental_from_pose
-from servo.control import MonoGeodesicLaw, MonoLinearLaw, StereoEpipolarLaw, StereoLinearLaw
+from servo.control import (
+    AdaptiveMonoGeodesicLaw,
+    MonoGeodesicLaw,
+    MonoLinearLaw,
+    StereoEpipolarLaw,
+    StereoLinearLaw,
+)
 from servo.geometry import pixels2bearings, rotation_about_axis
 from servo.rig import AuxMirror, table2_rig
 from servo.sim import SimulatedBench
@@ -20,6 +26,8 @@ from ._runs import closed_loop, random_move
 
 RIG = table2_rig()
 LAWS = [("mono", "geodesic"), ("mono", "linear"), ("stereo", "geodesic"), ("stereo", "linear")]
+# Mono geodesic runs with both image models: the paper's rotation-only one and the adaptive.
+CASES = [(*ml, "adaptive") for ml in LAWS] + [("mono", "geodesic", "rotation")]
 
 
 def _true_calibration(rig):
@@ -33,15 +41,16 @@ def _true_calibration(rig):
 TRUE_CAL = _true_calibration(RIG)
 
 
-@pytest.mark.parametrize(("mode", "law"), LAWS)
+@pytest.mark.parametrize(("mode", "law", "jac"), CASES)
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1))
-def test_laws_converge_from_random_starts(mode, law, seed):
+def test_laws_converge_from_random_starts(mode, law, jac, seed):
     """Property: from any visible start to any visible target, the error ends < 0.05 px
     and decays exponentially at the gain (within 10 %)."""
     rng = np.random.default_rng(seed)
     q0, target = random_move(RIG, rng, min_px=40.0)
-    tel, summary, _ = closed_loop(RIG, TRUE_CAL, q0, target, mode=mode, law=law)
+    tel, summary, _ = closed_loop(RIG, TRUE_CAL, q0, target, mode=mode, law=law,
+                                  mono_jacobian=jac)
     assert summary["converged"]
     assert summary["final_error_px"] < 0.05
     assert summary["decay_rate_over_gain"] == pytest.approx(1.0, abs=0.10)
@@ -60,12 +69,28 @@ def test_stereo_image_trajectories_are_straight(law):
     assert max(devs) < 0.5, devs
 
 
+def test_adaptive_mono_geodesic_trajectories_are_straight():
+    """Mono: with the image Jacobian estimated on line the paths are straight (< 0.5 px)
+    over 150-260 px moves; the paper's rotation-only model is measurably bent by the
+    camera-pivot parallax (README: up to ~2.6 px)."""
+    rng = np.random.default_rng(9)
+    adaptive, rotation = [], []
+    for _ in range(10):
+        q0, target = random_move(RIG, rng, min_px=150.0, max_px=260.0)
+        for jac, out in (("adaptive", adaptive), ("rotation", rotation)):
+            _, s, _ = closed_loop(RIG, TRUE_CAL, q0, target, mode="mono", law="geodesic",
+                                  seconds=1.0, mono_jacobian=jac)
+            out.append(s["max_line_deviation_px"]["left"])
+    assert max(adaptive) < 0.5, adaptive
+    assert max(rotation) > 2 * max(adaptive)
+
+
 def test_mono_geodesic_trajectory_is_straight_in_the_table2_scenario():
     from servo.simulate import GOAL_RAD, START_RAD
 
     target = SimulatedBench(RIG, render=None, initial_rad=GOAL_RAD).ideal_spots()
     _, s, _ = closed_loop(RIG, TRUE_CAL, np.array(START_RAD), target, mode="mono",
-                          law="geodesic")
+                          law="geodesic", mono_jacobian="rotation")
     assert s["move_px"]["left"] > 180
     assert s["max_line_deviation_px"]["left"] < 0.5
 
@@ -168,7 +193,7 @@ def test_stereo_law_reports_degenerate_geometry():
 GOOD = np.array([0.0, 0.0, 1.0])
 
 
-@pytest.mark.parametrize("cls", [MonoGeodesicLaw, MonoLinearLaw])
+@pytest.mark.parametrize("cls", [MonoGeodesicLaw, MonoLinearLaw, AdaptiveMonoGeodesicLaw])
 @pytest.mark.parametrize(
     ("arg", "value"),
     [("x", [0, 0]), ("x", [0, 0, 0]), ("x", [np.nan, 0, 1]), ("x_star", [np.inf, 0, 1]),

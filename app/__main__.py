@@ -1,0 +1,146 @@
+"""Start the surgeon console on the simulated stereo bench.
+
+    laser-console [--host 127.0.0.1] [--port 8000] [--viser-port 8080] [--mode stereo]
+                  [--token TOKEN]
+
+Prints the page URL (with the access token) and stops cleanly on Ctrl-C / SIGTERM: the
+servo loop, frame and 3D-view threads are stopped and both ports released.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import logging
+import os
+import secrets
+import sys
+import threading
+from collections.abc import Sequence
+
+import numpy as np
+import uvicorn
+
+from servo.geometry import transform_points
+
+from .api import create_app
+from .runtime import CommandError, Console, ConsoleOptions
+
+log = logging.getLogger("laser-console")
+
+VIEW_HZ = 20.0
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="laser-console", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    ap.add_argument("--port", type=int, default=8000, help="web console port (default 8000)")
+    ap.add_argument("--viser-port", type=int, default=8080,
+                    help="viser 3D view port (default 8080; 0 = any free port)")
+    ap.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
+    ap.add_argument("--mode", choices=["mono", "stereo"], default="stereo")
+    ap.add_argument("--token", default=os.environ.get("LASER_CONSOLE_TOKEN"),
+                    help="access token (default: $LASER_CONSOLE_TOKEN, else a random one)")
+    args = ap.parse_args(argv)
+    for name in ("port", "viser_port"):
+        p = getattr(args, name)
+        if not 0 <= p <= 65535:
+            ap.error(f"--{name.replace('_', '-')} must be a port number (0-65535)")
+    if args.token is not None and len(args.token) < 8:
+        ap.error("--token must be at least 8 characters")
+    return args
+
+
+class ViewPublisher:
+    """Feeds the viser 3D view from the console at ``VIEW_HZ`` in its own thread, so the
+    servo loop never waits for the view."""
+
+    def __init__(self, console: Console, view) -> None:
+        self.console = console
+        self.view = view
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="view3d", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        while not self._stop.wait(1.0 / VIEW_HZ):
+            tel = self.console.last_telemetry()
+            if tel is None:
+                continue
+            try:
+                self.view.update(mirror_rad=np.array(tel.mirror_rad),
+                                 frames=self.console.latest_frames(), spots=tel.spots)
+            except Exception:  # the view is a convenience: never take the console down
+                log.exception("3D view update failed")
+
+
+def target_from_3d(console: Console, X_mm: np.ndarray) -> None:
+    """A click on the tissue in the 3D view: project the point into the lead (left) image
+    through the auxiliary mirror (eq. 15) and set it as the desired spot."""
+    rig = console.bench.rig
+    uv = rig.cameras["left"].project(transform_points(rig.aux.w_D, np.asarray(X_mm)))[0]
+    try:
+        console.set_target("left", float(uv[0]), float(uv[1]))
+    except CommandError as exc:
+        log.warning("3D target refused: %s", exc.message)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    token = args.token or secrets.token_urlsafe(18)
+    if not _is_loopback(args.host):
+        log.warning("binding %s: the console is reachable from the network; protect the "
+                    "token", args.host)
+    console = Console(ConsoleOptions(mode=args.mode))
+    view = publisher = None
+    viser_url = None
+    if not args.no_viser:
+        from .view3d import BenchView
+
+        view = BenchView(console.bench.rig, host=args.host, port=args.viser_port,
+                         on_target=lambda X: target_from_3d(console, X))
+        shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+        viser_url = f"http://{shown}:{view.port}"
+    app = create_app(console, token=token, viser_url=viser_url)
+    config = uvicorn.Config(app, host=args.host, port=args.port, log_level="warning",
+                            ws_ping_interval=20)
+    server = uvicorn.Server(config)
+    console.start()
+    if view is not None:
+        publisher = ViewPublisher(console, view)
+        publisher.start()
+    shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+    print(f"Laser console: http://{shown}:{args.port}/?token={token}", flush=True)
+    if viser_url:
+        print(f"3D bench view: {viser_url}", flush=True)
+    try:
+        server.run()  # returns on Ctrl-C / SIGTERM (uvicorn installs the handlers)
+    finally:
+        if publisher is not None:
+            publisher.stop()
+        console.stop()
+        if view is not None:
+            view.close()
+        print("Laser console stopped.", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,545 @@
+"""The console's engine room: the servo loop thread, commands, snapshots and frames.
+
+Threads
+-------
+- *loop*: owns the bench and the :class:`servo.loop.ServoLoop`; steps it every period,
+  then runs queued commands (so nothing else ever touches the loop), and publishes a
+  snapshot. Web requests never run servo code themselves, and never wait on the loop for
+  longer than a command takes.
+- *frames*: JPEG-encodes the latest frames at the camera rate for the web panes.
+
+Commands raise :class:`CommandError` (with an HTTP status the API passes on) when a request
+cannot be honoured; state is left as it was.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass
+from queue import Empty, SimpleQueue
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+
+from servo.calibration import Calibration
+from servo.goals import Goal, LeadGoal, PathGoal, PointGoal, resample_polyline
+from servo.loop import MODE_CAMERAS, LoopConfig, ServoLoop, Telemetry
+from servo.matching import match_along_epipolar
+from servo.reach import beam_direction_for_targets, field_of_view_mask, mirror_angles_for
+from servo.render import RenderConfig
+from servo.sim import SimulatedBench
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CommandError", "Console", "ConsoleOptions"]
+
+Camera = Literal["left", "right"]
+
+
+class CommandError(Exception):
+    """A command that cannot be carried out; ``status`` is the HTTP status to answer."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+@dataclass(frozen=True)
+class ConsoleOptions:
+    """Start-up options of the console runtime."""
+
+    mode: Literal["mono", "stereo"] = "stereo"
+    period_s: float = 0.002
+    camera_fps: float = 30.0
+    jpeg_quality: int = 80
+    history_s: float = 6.0
+    specular: bool = True
+    match_min_score: float = 0.6
+    max_path_points: int = 2000
+    max_speed_px_s: float = 2000.0
+    path_step_px: float = 2.0
+    nominal_px_per_mm: float = 20.8  # f / working distance (1100 px / 53 mm): for mm/s paths
+
+
+class Console:
+    """Simulated bench + servo loop running in the background.
+
+    Use :meth:`start` / :meth:`stop` (or a ``with`` block); commands are methods that run in
+    the loop thread and return JSON-ready dicts.
+    """
+
+    def __init__(self, options: ConsoleOptions | None = None) -> None:
+        self.options = opts = options or ConsoleOptions()
+        self.bench = SimulatedBench(render=RenderConfig(specular=opts.specular))
+        self.calibration: Calibration = self.bench.calibrate()
+        self.loop = ServoLoop(self.bench, self.bench.rig.steering, calibration=self.calibration,
+                              config=LoopConfig(mode=opts.mode, period_s=opts.period_s))
+        self.size_px = {c: (cam.width_px, cam.height_px)
+                        for c, cam in self.bench.rig.cameras.items()}
+        self._commands: SimpleQueue[tuple[Callable[[], Any], Future]] = SimpleQueue()
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._frames_cv = threading.Condition()
+        self._threads: list[threading.Thread] = []
+        n_hist = int(opts.history_s / opts.period_s)
+        self._history: deque[Telemetry] = deque(maxlen=n_hist)
+        self._last: Telemetry | None = None
+        self._frames: dict[str, np.ndarray] = {}
+        self._jpeg: dict[str, bytes] = {}
+        self.frame_seq = 0
+        self._loop_hz = 0.0
+        self._fps = 0.0
+        self.overruns = 0
+        self._warnings: deque[tuple[float, str]] = deque(maxlen=16)
+        self.on_publish: list[Callable[[Telemetry], None]] = []
+        self._previews: dict[str, Any] = {}
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> Console:
+        if self._threads:
+            return self
+        self._stop.clear()
+        self._step_once()  # frames and a snapshot exist before the first request
+        for name, target in (("servo-loop", self._run_loop), ("frames", self._run_frames)):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._frames_cv:
+            self._frames_cv.notify_all()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self._threads.clear()
+        self.bench.driver.hold()
+        # Fail any command still queued so no caller waits forever.
+        while True:
+            try:
+                _, fut = self._commands.get_nowait()
+            except Empty:
+                break
+            fut.set_exception(CommandError(503, "console is shutting down"))
+
+    def __enter__(self) -> Console:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return bool(self._threads) and not self._stop.is_set()
+
+    # -- threads -----------------------------------------------------------------------------
+    def _step_once(self) -> Telemetry:
+        tel = self.loop.step()
+        with self._lock:
+            self._last = tel
+            self._history.append(tel)
+            self._frames = self.loop.last_frames
+        if tel.event == "spot_lost":
+            self._warn("spot lost: mirror held")
+        return tel
+
+    def _run_loop(self) -> None:
+        period = self.options.period_s
+        next_t = time.perf_counter()
+        window_t0, window_n = next_t, 0
+        while not self._stop.is_set():
+            try:
+                tel = self._step_once()
+                self._drain_commands()
+                for cb in list(self.on_publish):
+                    cb(tel)
+            except Exception:  # the loop must survive anything: hold the mirror, report
+                log.exception("servo loop step failed; mirror held")
+                self.bench.driver.hold()
+                self.loop.stop()
+                self._warn("internal error in the servo loop: servo stopped, mirror held")
+            window_n += 1
+            now = time.perf_counter()
+            if now - window_t0 >= 0.5:
+                self._loop_hz = window_n / (now - window_t0)
+                window_t0, window_n = now, 0
+            next_t += period
+            delay = next_t - now
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -10 * period:  # fell behind: do not try to catch up in a burst
+                self.overruns += 1
+                next_t = now
+
+    def _drain_commands(self, max_n: int = 16) -> None:
+        for _ in range(max_n):
+            try:
+                fn, fut = self._commands.get_nowait()
+            except Empty:
+                return
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(fn())
+            except BaseException as exc:  # handed to the caller, never kills the loop
+                fut.set_exception(exc)
+
+    def _run_frames(self) -> None:
+        interval = 1.0 / self.options.camera_fps
+        params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.options.jpeg_quality)]
+        t_next = time.perf_counter()
+        window_t0, window_n = t_next, 0
+        while not self._stop.is_set():
+            with self._lock:
+                frames = dict(self._frames)
+            jpeg = {}
+            for c, img in frames.items():
+                ok, buf = cv2.imencode(".jpg", img, params)
+                if ok:
+                    jpeg[c] = buf.tobytes()
+            with self._frames_cv:
+                self._jpeg = jpeg
+                self.frame_seq += 1
+                self._frames_cv.notify_all()
+            window_n += 1
+            now = time.perf_counter()
+            if now - window_t0 >= 1.0:
+                self._fps = window_n / (now - window_t0)
+                window_t0, window_n = now, 0
+            t_next += interval
+            time.sleep(max(0.0, t_next - time.perf_counter()))
+            if time.perf_counter() - t_next > 5 * interval:
+                t_next = time.perf_counter()
+
+    # -- access from other threads -------------------------------------------------------------
+    def submit(self, fn: Callable[[], Any], *, timeout_s: float = 5.0) -> Any:
+        """Run ``fn`` in the loop thread between two steps; returns its result or raises."""
+        if not self.running:
+            return fn()  # not started (tests, start-up): nothing else touches the loop
+        fut: Future = Future()
+        self._commands.put((fn, fut))
+        try:
+            return fut.result(timeout=timeout_s)
+        except TimeoutError as exc:
+            fut.cancel()
+            raise CommandError(503, "the servo loop did not answer in time") from exc
+
+    def latest_jpeg(self, camera: str) -> bytes | None:
+        with self._frames_cv:
+            return self._jpeg.get(camera)
+
+    def wait_jpeg(self, camera: str, after_seq: int, timeout_s: float = 1.0
+                  ) -> tuple[int, bytes | None]:
+        """Block until a frame newer than ``after_seq`` (for MJPEG streams)."""
+        with self._frames_cv:
+            self._frames_cv.wait_for(lambda: self.frame_seq > after_seq or self._stop.is_set(),
+                                     timeout=timeout_s)
+            return self.frame_seq, self._jpeg.get(camera)
+
+    def latest_frames(self) -> dict[str, np.ndarray]:
+        with self._lock:
+            return dict(self._frames)
+
+    def history(self, since_s: float | None = None) -> list[Telemetry]:
+        with self._lock:
+            if since_s is None:
+                return list(self._history)
+            return [t for t in self._history if t.t_s > since_s]
+
+    def last_telemetry(self) -> Telemetry | None:
+        with self._lock:
+            return self._last
+
+    def _warn(self, text: str) -> None:
+        with self._lock:
+            self._warnings.append((time.time(), text))
+
+    def warnings(self, max_age_s: float = 5.0) -> list[str]:
+        now = time.time()
+        with self._lock:
+            out = [w for t, w in self._warnings if now - t <= max_age_s]
+        last = self._last
+        if last is not None and last.state == "spot_lost":
+            out.insert(0, "spot lost: mirror held")
+        return list(dict.fromkeys(out))
+
+    def state(self) -> dict:
+        """``GET /api/state``: a JSON snapshot (only the cameras of the mode)."""
+        tel = self.last_telemetry()
+        cfg = self.loop.config
+        cams = cfg.cameras
+
+        def pix(p):
+            return None if p is None else {"u": p[0], "v": p[1]}
+
+        return {
+            "mode": cfg.mode,
+            "servo": tel.state if tel else self.loop.state,
+            "law": cfg.law,
+            "gain": cfg.gain,
+            "tolerance_px": cfg.tolerance_px,
+            "spots": {c: pix(tel.spots.get(c)) if tel else None for c in cams},
+            "targets": {c: pix(tel.targets.get(c)) if tel else None for c in cams},
+            "error_px": tel.error_px if tel else None,
+            "loop_hz": round(self._loop_hz, 1),
+            "fps": round(self._fps, 1),
+            "t": tel.t_s if tel else 0.0,
+            "pending_goals": self.loop.pending_goals,
+            "enabled": self.loop.enabled,
+            "mirror_rad": list(tel.mirror_rad) if tel else None,
+            "warnings": self.warnings(),
+        }
+
+    # -- commands (run in the loop thread through submit) --------------------------------------
+    def _check_camera(self, camera: str) -> None:
+        if camera not in MODE_CAMERAS[self.loop.config.mode]:
+            raise CommandError(409, f"camera {camera!r} is not used in "
+                                    f"{self.loop.config.mode} mode")
+
+    def _check_in_image(self, camera: str, uv: np.ndarray, what: str = "point") -> None:
+        w, h = self.size_px[camera]
+        if not (-0.5 <= uv[0] <= w - 0.5 and -0.5 <= uv[1] <= h - 0.5):
+            raise CommandError(422, f"{what} ({uv[0]:.1f}, {uv[1]:.1f}) is outside the "
+                                    f"{w}x{h} {camera} image")
+
+    def _other(self, camera: str) -> str:
+        return "right" if camera == "left" else "left"
+
+    def _F_pixels(self, lead: str) -> np.ndarray:
+        """F in pixels from ``lead`` to the other camera: ``p_other^T F p_lead = 0``."""
+        F = self.calibration.F_left_right
+        if F is None:
+            raise CommandError(409, "no left-right calibration: stereo targets unavailable")
+        return F if lead == "left" else F.T
+
+    def _resolve(self, camera: str, uv: np.ndarray, frames: dict[str, np.ndarray],
+                 *, label: str = "target") -> dict[str, np.ndarray]:
+        """Pixels per camera of the mode for a desired spot clicked in ``camera``; raises
+        409 when it cannot be placed there."""
+        mask = field_of_view_mask(frames[camera])
+        u, v = int(round(uv[0])), int(round(uv[1]))
+        h, w = mask.shape
+        if not mask[min(max(v, 0), h - 1), min(max(u, 0), w - 1)]:
+            raise CommandError(409, f"{label} is not visible: no tissue seen through the "
+                                    f"auxiliary mirror there in the {camera} image")
+        pixels = {camera: uv}
+        if self.loop.config.mode == "stereo":
+            other = self._other(camera)
+            m = match_along_epipolar(frames[camera], uv, frames[other], self._F_pixels(camera),
+                                     search_centre_px=uv, search_half_px=90.0)
+            if m is None or m.score < self.options.match_min_score:
+                score = "none" if m is None else f"{m.score:.2f}"
+                raise CommandError(409, f"no stereo match for the {label} in the {other} "
+                                        f"image (correlation {score})")
+            omask = field_of_view_mask(frames[other])
+            mu, mv = int(round(m.uv_px[0])), int(round(m.uv_px[1]))
+            if not omask[min(max(mv, 0), h - 1), min(max(mu, 0), w - 1)]:
+                raise CommandError(409, f"{label} is not visible in the {other} image")
+            pixels[other] = m.uv_px
+        self._check_reachable(pixels, label)
+        return pixels
+
+    def _check_reachable(self, pixels: dict[str, np.ndarray], label: str) -> None:
+        cal = self.calibration
+        K = {c: cal.cameras[c].K for c in pixels}
+        F = {c: cal.F(c) for c in pixels}
+        c_R_m = cal.cameras["left"].c_R_m if "left" in cal.cameras else None
+        z = beam_direction_for_targets(pixels, K, F, c_R_m)
+        q = mirror_angles_for(self.loop.kinematics, z)
+        limit = self.bench.driver.config.angle_limit_rad
+        if q is None or np.max(np.abs(q)) > limit:
+            need = "none" if q is None else f"{np.degrees(np.max(np.abs(q))):.2f} deg"
+            raise CommandError(409, f"{label} is not reachable by the beam through the mirror "
+                                    f"(mirror angle needed {need}, limit "
+                                    f"{np.degrees(limit):.2f} deg)")
+
+    def _goal_for(self, camera: str, pixels: dict[str, np.ndarray]) -> Goal:
+        if self.loop.config.mode == "stereo":
+            other = self._other(camera)
+            return LeadGoal(PointGoal(pixels), camera, other, self._F_pixels(camera))
+        return PointGoal(pixels)
+
+    @staticmethod
+    def _targets_json(pixels: dict[str, np.ndarray]) -> dict:
+        return {c: {"u": float(p[0]), "v": float(p[1])} for c, p in pixels.items()}
+
+    def _install(self, mode: str, goals: list[Goal]) -> None:
+        """In the loop thread: replace the goals (fails if the mode changed meanwhile)."""
+        if self.loop.config.mode != mode:
+            raise CommandError(409, "the mode changed while the request was prepared")
+        self.loop.clear_goals()
+        for g in goals:
+            self.loop.add_goal(g)
+        if not self.loop.enabled:
+            self.loop.start()
+
+    def set_target(self, camera: str, u: float, v: float, *, correct: bool = False) -> dict:
+        """A click: new desired spot (stereo: matched in the other image), or with
+        ``correct`` a correction of the current goal's matched pixel in ``camera``.
+
+        Matching and checks run in the caller's thread (they read only frames and the
+        calibration); only installing the goal runs in the loop thread.
+        """
+        mode = self.loop.config.mode
+        self._check_camera(camera)
+        uv = np.array([u, v], float)
+        self._check_in_image(camera, uv)
+        if correct:
+            return self.submit(lambda: self._correct(camera, uv))
+        pixels = self._resolve(camera, uv, self.latest_frames())
+        self.submit(lambda: self._install(mode, [self._goal_for(camera, pixels)]))
+        return {"targets": self._targets_json(pixels), "lead": camera}
+
+    def _correct(self, camera: str, uv: np.ndarray) -> dict:
+        goal = self.loop.goal
+        if self.loop.config.mode != "stereo":
+            raise CommandError(409, "corrections apply to the matched target in stereo mode")
+        if not isinstance(goal, LeadGoal) or goal.follower != camera or not isinstance(
+                goal.inner, PointGoal):
+            raise CommandError(409, f"no matched target in the {camera} image to correct")
+        pixels = dict(goal.inner.pixels)
+        pixels[camera] = uv
+        self._check_reachable(pixels, "corrected target")
+        goal.inner = PointGoal(pixels)
+        return {"targets": self._targets_json(pixels), "lead": goal.lead}
+
+    def _validate_points(self, camera: str, points: Sequence[Sequence[float]]) -> np.ndarray:
+        pts = np.asarray(points, float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
+            raise CommandError(422, "points must be a non-empty list of [u, v] pairs")
+        if len(pts) > self.options.max_path_points:
+            raise CommandError(422, f"too many points ({len(pts)} > "
+                                    f"{self.options.max_path_points})")
+        if not np.all(np.isfinite(pts)):
+            raise CommandError(422, "points must be finite numbers")
+        for i, p in enumerate(pts):
+            self._check_in_image(camera, p, what=f"point {i}")
+        return pts
+
+    def set_targets(self, camera: str, points: Sequence[Sequence[float]]) -> dict:
+        """Targets visited in order (each when the one before is reached); all-or-nothing."""
+        mode = self.loop.config.mode
+        self._check_camera(camera)
+        pts = self._validate_points(camera, points)
+        frames = self.latest_frames()
+        resolved = [self._resolve(camera, p, frames, label=f"target {i}")
+                    for i, p in enumerate(pts)]
+        self.submit(lambda: self._install(mode, [self._goal_for(camera, px) for px in resolved]))
+        return {"targets": [self._targets_json(px) for px in resolved], "lead": camera}
+
+    def plan_path(self, camera: str, points: Sequence[Sequence[float]], speed_px_s: float
+                  ) -> tuple[dict[str, np.ndarray], float]:
+        """Resample (every ``path_step_px``), check and match a drawn path; no side effect."""
+        self._check_camera(camera)
+        pts = self._validate_points(camera, points)
+        if len(pts) < 2:
+            raise CommandError(422, "a path needs at least 2 points")
+        if not (math.isfinite(speed_px_s) and 0 < speed_px_s <= self.options.max_speed_px_s):
+            raise CommandError(422, f"speed must be in (0, {self.options.max_speed_px_s}] px/s")
+        lead = resample_polyline(pts, self.options.path_step_px)
+        if len(lead) < 2:
+            raise CommandError(422, "the path has zero length")
+        frames = self.latest_frames()
+        paths = {camera: lead}
+        if self.loop.config.mode == "stereo":
+            other = self._other(camera)
+            # Match every few px (texture changes slowly) and interpolate between.
+            idx = np.unique(np.r_[np.arange(0, len(lead), 4), len(lead) - 1])
+            matched = []
+            for k in idx:
+                pix = self._resolve(camera, lead[k], frames, label=f"path point {k}")
+                matched.append(pix[other])
+            matched_a = np.array(matched)
+            paths[other] = np.column_stack([np.interp(np.arange(len(lead)), idx, matched_a[:, j])
+                                            for j in range(2)])
+        else:
+            for k in range(0, len(lead), 4):
+                self._resolve(camera, lead[k], frames, label=f"path point {k}")
+        return paths, float(speed_px_s)
+
+    def set_path(self, camera: str, points: Sequence[Sequence[float]], *,
+                 speed_px_s: float | None = None, speed_mm_s: float | None = None,
+                 preview: bool = False) -> dict:
+        """Follow a drawn path at constant spot speed (first moves to its start)."""
+        if (speed_px_s is None) == (speed_mm_s is None):
+            raise CommandError(422, "give exactly one of speed_px_s and speed_mm_s")
+        speed = speed_px_s if speed_px_s is not None else speed_mm_s * \
+            self.options.nominal_px_per_mm
+
+        mode = self.loop.config.mode
+        paths, spd = self.plan_path(camera, points, float(speed))
+        length = float(np.sum(np.linalg.norm(np.diff(paths[camera], axis=0), axis=1)))
+        out = {"camera": camera, "speed_px_s": spd, "length_px": length,
+               "duration_s": length / spd, "preview": preview,
+               "paths": {c: p.round(3).tolist() for c, p in paths.items()}}
+        if preview:
+            return out
+        start = {c: p[0] for c, p in paths.items()}
+        path_goal = PathGoal(paths, spd, lead=camera, lookahead_s=1.0 / self.loop.config.gain)
+        if mode == "stereo":
+            other = self._other(camera)
+            F = self._F_pixels(camera)
+            goals: list[Goal] = [LeadGoal(PointGoal(start), camera, other, F),
+                                 LeadGoal(path_goal, camera, other, F)]
+        else:
+            goals = [PointGoal(start), path_goal]
+        self.submit(lambda: self._install(mode, goals))
+        return out
+
+    def start_servo(self) -> dict:
+        return self.submit(lambda: (self.loop.start(), {"servo": self.loop.state})[1])
+
+    def stop_servo(self) -> dict:
+        return self.submit(lambda: (self.loop.stop(), {"servo": self.loop.state})[1])
+
+    def emergency_stop(self) -> dict:
+        """Immediate stop: hold the mirror, clear every goal."""
+        def run() -> dict:
+            self.loop.stop()
+            self.loop.clear_goals()
+            return {"servo": self.loop.state, "pending_goals": 0}
+        return self.submit(run)
+
+    def clear(self) -> dict:
+        def run() -> dict:
+            self.loop.clear_goals()
+            return {"servo": self.loop.state, "pending_goals": 0}
+        return self.submit(run)
+
+    def undo(self) -> dict:
+        """Drop the last queued goal (the current one if it is the only one)."""
+        def run() -> dict:
+            goals = self.loop._goals  # noqa: SLF001 - the runtime owns the loop
+            if goals:
+                goals.pop()
+            elif self.loop.goal is not None:
+                self.loop.clear_goals()
+            else:
+                raise CommandError(409, "nothing to undo")
+            return {"pending_goals": self.loop.pending_goals}
+        return self.submit(run)
+
+    def config(self) -> dict:
+        cfg = self.loop.config
+        return {"mode": cfg.mode, "law": cfg.law, "gain": cfg.gain,
+                "tolerance_px": cfg.tolerance_px, "period_s": cfg.period_s}
+
+    def configure(self, **changes: Any) -> dict:
+        changes = {k: v for k, v in changes.items() if v is not None}
+
+        def run() -> dict:
+            try:
+                self.loop.configure(**changes)
+            except ValueError as exc:
+                raise CommandError(422, str(exc)) from exc
+            return self.config()
+
+        return self.submit(run)

@@ -1,0 +1,154 @@
+"""Closed loop on rendered images: convergence with noise, spot loss, goal queue,
+telemetry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from servo.goals import LeadGoal, PathGoal, PointGoal
+from servo.loop import LoopConfig, ServoLoop
+from servo.render import RenderConfig
+from servo.sim import SimulatedBench
+
+from ._runs import random_move
+
+
+@pytest.fixture(scope="module")
+def bench_and_cal():
+    bench = SimulatedBench(render=RenderConfig(specular=True))
+    return bench, bench.calibrate()
+
+
+def _truth_error(bench, target):
+    ideal = bench.ideal_spots()
+    return {c: float(np.linalg.norm(ideal[c] - target[c])) for c in target}
+
+
+@pytest.mark.parametrize("mode", ["mono", "stereo"])
+@pytest.mark.parametrize("law", ["geodesic", "linear"])
+def test_rendered_loop_converges_under_0p2_px(bench_and_cal, mode, law):
+    """Images + noise + detector + estimated F: the true spot ends < 0.2 px from the
+    target in every camera of the mode, from several random starts."""
+    bench, cal = bench_and_cal
+    rng = np.random.default_rng(hash((mode, law)) % 2**32)
+    for _ in range(3):
+        q0, target = random_move(bench.rig, rng, min_px=60.0, limit_rad=0.06)
+        bench.driver.command_angles(q0)
+        bench.settle(0.1)
+        loop = ServoLoop(bench, bench.rig.steering, calibration=cal,
+                         config=LoopConfig(mode=mode, law=law))
+        want = {c: target[c] for c in loop.config.cameras}
+        loop.set_target(want)
+        loop.start()
+        tel = loop.run(900)
+        assert tel[-1].state == "converged", tel[-1]
+        err = _truth_error(bench, want)
+        assert max(err.values()) < 0.2, err
+
+
+def test_spot_lost_holds_the_mirror_and_recovers(bench_and_cal):
+    bench, cal = bench_and_cal
+    bench.driver.command_angles(np.array([0.04, -0.03]))
+    bench.settle(0.1)
+    target = SimulatedBench(bench.rig, render=None, initial_rad=(-0.03, 0.03)).ideal_spots()
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal)
+    loop.set_target(target)
+    loop.start()
+    loop.run(50)
+    bench.occluded.add("right")
+    tel = loop.run(3)
+    assert tel[0].state == "spot_lost" and tel[0].event == "spot_lost"
+    held = bench.driver.angles_rad
+    tel = loop.run(100)
+    assert all(t.state == "spot_lost" for t in tel)
+    assert all(np.allclose(t.omega_rad_s, 0.0) for t in tel)
+    np.testing.assert_allclose(bench.driver.angles_rad, held, atol=1e-5)  # did not move
+    bench.occluded.clear()
+    tel = loop.run(700)
+    assert any(t.event == "spot_found" for t in tel)
+    assert tel[-1].state == "converged"
+
+
+def test_goals_are_visited_in_order(bench_and_cal):
+    bench, cal = bench_and_cal
+    bench.driver.command_angles(np.zeros(2))
+    bench.settle(0.1)
+    pts = [SimulatedBench(bench.rig, render=None, initial_rad=q).ideal_spots()
+           for q in ((0.03, 0.02), (-0.02, 0.04), (0.0, -0.03))]
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal)
+    loop.queue_targets(pts)
+    assert loop.pending_goals == 3
+    loop.start()
+    tel = loop.run(2500)
+    events = [t.event for t in tel if t.event in ("goal_reached", "converged")]
+    assert events[:3] == ["goal_reached", "goal_reached", "converged"]
+    seen = []
+    for t in tel:
+        tl = t.targets["left"]
+        if not seen or seen[-1] != tl:
+            seen.append(tl)
+    assert seen == [tuple(p["left"]) for p in pts]
+
+
+def test_lead_goal_converges_in_both_images_with_a_poor_match(bench_and_cal):
+    """Stereo target set in the left image with a follower pixel 1.5 px off along the
+    epipolar line (a bad stereo match): both images still converge (< 0.2 px)."""
+    bench, cal = bench_and_cal
+    bench.driver.command_angles(np.array([0.03, 0.03]))
+    bench.settle(0.1)
+    truth = SimulatedBench(bench.rig, render=None, initial_rad=(-0.02, -0.03)).ideal_spots()
+    line = cal.F_left_right @ np.r_[truth["left"], 1.0]
+    along = np.array([-line[1], line[0]]) / np.hypot(line[0], line[1])
+    hint = {"left": truth["left"], "right": truth["right"] + 1.5 * along}
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal)
+    loop.add_goal(LeadGoal(PointGoal(hint), "left", "right", cal.F_left_right))
+    loop.start()
+    tel = loop.run(1000)
+    assert tel[-1].state == "converged"
+    err = _truth_error(bench, truth)
+    assert max(err.values()) < 0.2, err
+
+
+def test_path_goal_reaches_its_end(bench_and_cal):
+    bench, cal = bench_and_cal
+    bench.driver.command_angles(np.zeros(2))
+    bench.settle(0.1)
+    start = bench.ideal_spots()["left"]
+    path = np.array([start, start + [80.0, 0.0], start + [80.0, 60.0]])
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal,
+                     config=LoopConfig(mode="mono"))
+    goal = PathGoal({"left": path}, speed_px_s=120.0, lookahead_s=0.1)
+    loop.add_goal(goal)
+    loop.start()
+    tel = loop.run(int((goal.duration_s + 1.0) / 0.002))
+    assert tel[-1].state == "converged"
+    assert np.linalg.norm(np.array(tel[-1].spots["left"]) - path[-1]) < 0.2
+
+
+def test_telemetry_record_is_complete(bench_and_cal):
+    bench, cal = bench_and_cal
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal)
+    loop.set_target(bench.ideal_spots())
+    loop.start()
+    rec = loop.step().to_json()
+    for k in ("t", "servo", "spots", "targets", "errors", "error_px", "omega", "mirror_rad",
+              "command_rad", "volts"):
+        assert k in rec
+    assert set(rec["spots"]) == {"left", "right"}
+
+
+def test_bad_targets_and_settings_are_refused(bench_and_cal):
+    bench, cal = bench_and_cal
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal)
+    with pytest.raises(ValueError, match="right"):
+        loop.set_target({"left": (100.0, 100.0)})
+    with pytest.raises(ValueError, match="finite"):
+        loop.set_target({"left": (np.nan, 1.0), "right": (1.0, 1.0)})
+    with pytest.raises(ValueError, match="gain"):
+        loop.configure(gain=-2.0)
+    assert loop.config.gain == 10.0
+    with pytest.raises(ValueError, match="unknown"):
+        loop.configure(speed=1)
+    with pytest.raises(ValueError, match="calibration"):
+        ServoLoop(bench, bench.rig.steering, calibration=None)
