@@ -14,6 +14,7 @@ import ipaddress
 import logging
 import os
 import secrets
+import signal
 import sys
 import threading
 from collections.abc import Sequence
@@ -101,6 +102,10 @@ def target_from_3d(console: Console, X_mm: np.ndarray) -> None:
         log.warning("3D target refused: %s", exc.message)
 
 
+def _raise_system_exit(signum: int, frame: object) -> None:
+    raise SystemExit(0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -119,8 +124,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
         viser_url = f"http://{shown}:{view.port}"
     app = create_app(console, token=token, viser_url=viser_url)
+    # MJPEG streams never end by themselves: give open connections 2 s at shutdown.
     config = uvicorn.Config(app, host=args.host, port=args.port, log_level="warning",
-                            ws_ping_interval=20)
+                            ws_ping_interval=20, timeout_graceful_shutdown=2.0)
     server = uvicorn.Server(config)
     console.start()
     if view is not None:
@@ -130,8 +136,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"Laser console: http://{shown}:{args.port}/?token={token}", flush=True)
     if viser_url:
         print(f"3D bench view: {viser_url}", flush=True)
+    # uvicorn handles SIGINT/SIGTERM, shuts down, then re-raises the signal to the handler
+    # that was installed before it: make that SIGTERM handler an exception, so the clean-up
+    # below runs (the default one would kill the process with the mirror not held).
+    signal.signal(signal.SIGTERM, _raise_system_exit)
     try:
-        server.run()  # returns on Ctrl-C / SIGTERM (uvicorn installs the handlers)
+        server.run()
+    except (KeyboardInterrupt, SystemExit):
+        pass
     finally:
         if publisher is not None:
             publisher.stop()

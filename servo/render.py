@@ -119,6 +119,10 @@ class CameraRenderer:
         self._bank = bank
         self._k = 0
         self._colour = np.array(self.cfg.spot_colour, np.float32)
+        # Fresh-looking noise for the spot window without drawing normals every frame: a
+        # pool much larger than a window, read at a random offset.
+        self._noise_pool = rng.normal(0.0, self.cfg.noise_sigma, (256, 256, 3)).astype(
+            np.float32)
 
     def render(self, view: SpotView | None, *, power: float = 1.0) -> np.ndarray:
         """BGR uint8 frame (H, W, 3) with the spot of ``view`` (if visible) drawn in."""
@@ -146,5 +150,9 @@ class CameraRenderer:
         peak = self.cfg.spot_peak * power * (self.cfg.spot_ref_sigma_px / det_sig) ** 2
         g = (peak * np.exp(-0.5 * q))[..., None] * self._colour
         patch = self.background[y0:y1, x0:x1].astype(np.float32) + g
-        patch += self._rng.normal(0.0, self.cfg.noise_sigma, patch.shape).astype(np.float32)
-        frame[y0:y1, x0:x1] = np.clip(patch, 0, 255).astype(np.uint8)
+        ph, pw = patch.shape[:2]
+        oy = int(self._rng.integers(0, 256 - ph)) if ph < 256 else 0
+        ox = int(self._rng.integers(0, 256 - pw)) if pw < 256 else 0
+        patch += self._noise_pool[oy:oy + ph, ox:ox + pw][: patch.shape[0], : patch.shape[1]]
+        np.clip(patch, 0, 255, out=patch)
+        frame[y0:y1, x0:x1] = patch

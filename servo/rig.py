@@ -275,42 +275,51 @@ class Rig:
             return SpotView(camera, "no_spot")
         X_R = trace.virtual_spot_mm
         c = cam.centre_mm
-        c_X = transform_points(cam.c_T_w, X_R)
+        R_cw = cam.c_T_w[:3, :3]
+        c_X = R_cw @ X_R + cam.c_T_w[:3, 3]
         if c_X[2] <= 0:
             return SpotView(camera, "behind_camera")
-        uv = cam.project(X_R)[0]
+        p = cam.K @ c_X
+        uv = p[:2] / p[2]
         # The reflected line of sight must leave the tissue from its lit side.
-        virtual_cam = transform_points(self.aux.w_D, c)
+        virtual_cam = self.aux.w_D[:3, :3] @ c + self.aux.w_D[:3, 3]
         if (virtual_cam - trace.spot_mm) @ self.tissue.normal_at(trace.spot_mm)[0] <= 0:
             return SpotView(camera, "back_facing", uv_px=uv)
-        _, ok = self.aux.intersect(c, X_R - c)
-        t_mirror = (self.aux.d_mm - c @ self.aux.normal) / ((X_R - c) @ self.aux.normal)
-        if not ok[0] or t_mirror >= 1.0:
+        # Line of sight camera -> X_R must cross the mirror plane inside the aperture.
+        n = self.aux.normal
+        ray = X_R - c
+        denom = ray @ n
+        t_mirror = (self.aux.d_mm - c @ n) / denom if denom < 0 else np.inf
+        rel = c + t_mirror * ray - self.aux.centre_mm if np.isfinite(t_mirror) else None
+        if (rel is None or not 0 < t_mirror < 1.0
+                or abs(rel @ self.aux.axis_s) > self.aux.half_size_mm[0]
+                or abs(rel @ self.aux.axis_t) > self.aux.half_size_mm[1]):
             return SpotView(camera, "outside_aperture", uv_px=uv)
         if not cam.in_image(uv)[0]:
             return SpotView(camera, "outside_image", uv_px=uv)
-        cov = self._spot_covariance(cam, trace)
+        cov = self._spot_covariance(cam, trace, c_X)
         return SpotView(camera, "visible", uv_px=uv, cov_px2=cov, depth_mm=float(c_X[2]))
 
-    def _spot_covariance(self, cam: Camera, trace: BeamTrace) -> np.ndarray:
+    def _spot_covariance(self, cam: Camera, trace: BeamTrace, c_X: np.ndarray) -> np.ndarray:
         """Image covariance (2, 2) in px^2 of the spot's Gaussian intensity footprint.
 
         The beam's circular cross-section of 1/e^2 radius w (sigma = w/2) lands on the tissue
         stretched by 1/cos(incidence) along the plane of incidence; the footprint is mapped to
-        the image through the local Jacobian of (tissue tangent plane -> D -> camera).
+        the image through the Jacobian of (tissue tangent plane -> D -> camera -> pixels).
         """
         X = trace.spot_mm
         n = self.tissue.normal_at(X)[0]
         beam = unit(X - trace.points_mm[-2], "beam")
         a = beam - (beam @ n) * n
-        a = unit(a, "a") if np.linalg.norm(a) > 1e-9 else unit(np.cross(n, [1.0, 0, 0]), "a")
+        a = unit(a, "a") if a @ a > 1e-18 else unit(np.cross(n, [1.0, 0, 0]), "a")
         b = np.cross(n, a)
         sigma = 0.5 * trace.spot_radius_mm
         stretch = 1.0 / max(np.cos(trace.incidence_rad), 0.2)
-        eps = 1e-3
-        pts = np.array([X, X + eps * a, X + eps * b])
-        uv = cam.project(transform_points(self.aux.w_D, pts))
-        J = np.column_stack([(uv[1] - uv[0]) / eps, (uv[2] - uv[0]) / eps])
+        x, y, z = c_X
+        K = cam.K
+        J_proj = np.array([[K[0, 0] / z, K[0, 1] / z, -(K[0, 0] * x + K[0, 1] * y) / z**2],
+                           [0.0, K[1, 1] / z, -K[1, 1] * y / z**2]])
+        J = J_proj @ cam.c_T_w[:3, :3] @ self.aux.w_D[:3, :3] @ np.column_stack([a, b])
         S = np.diag([(sigma * stretch) ** 2, sigma**2])
         return J @ S @ J.T + (cam.defocus_px**2) * np.eye(2)
 

@@ -1,0 +1,484 @@
+"""Browser tests of the surgeon console: the real app in a subprocess, driven through Chromium.
+
+Run: ``.venv/bin/python -m pytest tests/e2e -m e2e -v`` (about a minute). A full-page
+screenshot of every test goes to ``artifacts/e2e/<test-name>.png``, the console's output to
+``artifacts/e2e/console.log``. Chromium must be at /usr/bin/chromium (Debian package).
+
+Spot positions are in left-image pixels; targets and paths were chosen where the stereo
+matching accepts them and the spot detector keeps the spot on the way.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+from .conftest import ApiError, ConsoleServer, wait_ready
+
+pytestmark = pytest.mark.e2e
+
+# A desired spot well inside the tissue seen through the auxiliary mirror, reachable and
+# matchable in the right image. Fractional on purpose: it checks the half-pixel convention.
+TARGET_UV = (352.3, 247.6)
+
+# Candidate L-shaped paths (left image px, ~150-160 px long), starting near TARGET_UV: the
+# first whose preview the console accepts is drawn with the mouse (stereo matching refuses
+# some texture areas).
+L_PATHS = [
+    [(350.0, 245.0), (350.0, 185.0), (250.0, 185.0)],
+    [(350.0, 250.0), (350.0, 190.0), (260.0, 190.0)],
+    [(330.0, 250.0), (330.0, 190.0), (420.0, 190.0)],
+    [(250.0, 200.0), (350.0, 200.0), (350.0, 260.0)],
+]
+# Later desired spots, chosen where the spot detector keeps the spot on the way there.
+STOP_TARGET_UV = (310.0, 180.0)
+LIST_TARGETS_UV = [(330.0, 200.0), (360.0, 215.0), (320.0, 225.0)]
+
+
+# -- helpers ------------------------------------------------------------------------------------
+
+def wait_until(predicate, timeout_s: float, interval_s: float = 0.1, what: str = "condition"):
+    """Poll ``predicate`` until it returns a truthy value; that value is returned."""
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while True:
+        last = predicate()
+        if last:
+            return last
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:.1f} s waiting for {what}")
+        time.sleep(interval_s)
+
+
+def pane_geometry(page, camera: str) -> dict:
+    """Bounding rect and borders of the overlay canvas, and its intrinsic size."""
+    return page.evaluate(
+        """(cam) => {
+            const c = document.querySelector(`[data-camera="${cam}"] canvas`);
+            const r = c.getBoundingClientRect();
+            const cs = getComputedStyle(c);
+            return {left: r.left, top: r.top, width: r.width, height: r.height,
+                    bl: parseFloat(cs.borderLeftWidth), bt: parseFloat(cs.borderTopWidth),
+                    br: parseFloat(cs.borderRightWidth), bb: parseFloat(cs.borderBottomWidth),
+                    w: c.width, h: c.height};
+        }""",
+        camera,
+    )
+
+
+def image_to_client(geom: dict, u: float, v: float) -> tuple[float, float]:
+    """Independent (Python) version of the page mapping: image pixel -> client px."""
+    cw = geom["width"] - geom["bl"] - geom["br"]
+    ch = geom["height"] - geom["bt"] - geom["bb"]
+    return (geom["left"] + geom["bl"] + (u + 0.5) * cw / geom["w"],
+            geom["top"] + geom["bt"] + (v + 0.5) * ch / geom["h"])
+
+
+def dist(a, b) -> float:
+    return math.hypot(a[0] - b[0], a[1] - b[1])
+
+
+def uv(p: dict | None) -> tuple[float, float] | None:
+    return None if p is None else (p["u"], p["v"])
+
+
+def spot_lost_note(server: ConsoleServer) -> str:
+    st = server.get("/api/state")
+    if st["servo"] == "spot_lost" or any(s is None for s in st["spots"].values()):
+        return (f" -- the spot detector reports the spot lost (servo={st['servo']}, "
+                f"spots={st['spots']}): servo/detect.py, not the page")
+    return f" (state: {st})"
+
+
+def point_to_polyline(p, pts) -> float:
+    best = math.inf
+    for a, b in zip(pts[:-1], pts[1:], strict=False):
+        ax, ay = a
+        dx, dy = b[0] - ax, b[1] - ay
+        L2 = dx * dx + dy * dy
+        f = 0.0 if L2 == 0 else max(0.0, min(1.0, ((p[0] - ax) * dx + (p[1] - ay) * dy) / L2))
+        best = min(best, math.hypot(p[0] - ax - f * dx, p[1] - ay - f * dy))
+    return best
+
+
+def frame_signature(page, camera: str) -> list[int]:
+    """A coarse fingerprint of the live image currently shown in a pane."""
+    return page.evaluate(
+        """(cam) => {
+            const img = document.querySelector(`[data-camera="${cam}"] img`);
+            const c = document.createElement('canvas');
+            c.width = 160; c.height = 120;
+            const ctx = c.getContext('2d', {willReadFrequently: true});
+            ctx.drawImage(img, 0, 0, 160, 120);
+            const d = ctx.getImageData(0, 0, 160, 120).data;
+            const sig = new Array(48).fill(0);
+            for (let y = 0; y < 120; y++) for (let x = 0; x < 160; x++) {
+                const k = (Math.floor(y / 20) * 8 + Math.floor(x / 20));
+                const i = (y * 160 + x) * 4;
+                sig[k] += d[i] + 2 * d[i + 1] + d[i + 2];
+            }
+            return sig;
+        }""",
+        camera,
+    )
+
+
+# -- 1. page loads ------------------------------------------------------------------------------
+
+def test_page_loads(page, server: ConsoleServer, page_errors):
+    assert page.title() == "Laser Servo Console"
+    for cam in ("left", "right"):
+        pane = page.locator(f'[data-camera="{cam}"]')
+        assert pane.is_visible(), f"{cam} pane not visible"
+        assert pane.locator("img").count() == 1
+        assert pane.locator("canvas").count() == 1
+    stop = page.locator("#btn-estop")
+    assert stop.is_visible()
+    assert stop.inner_text().strip() == "STOP"
+    box = stop.bounding_box()
+    assert box["width"] >= 100 and box["height"] >= 50, box
+    assert page.evaluate("getComputedStyle(document.getElementById('btn-estop')).position") \
+        == "fixed"
+    # The token left the address bar but stays in sessionStorage.
+    assert "token=" not in page.url
+    assert page.evaluate("sessionStorage.getItem('laserConsoleToken')") == server.token
+    page.wait_for_function("document.getElementById('st-servo').textContent === 'idle'")
+    page.wait_for_timeout(500)  # let a few telemetry frames render
+    assert page_errors.own(server.base_url) == [], page_errors.own(server.base_url)
+    assert page.locator("#last-error").is_hidden()
+    assert page.locator("#auth-banner").is_hidden()
+
+
+# -- 2. live images -----------------------------------------------------------------------------
+
+def test_live_images(page, server: ConsoleServer):
+    for cam in ("left", "right"):
+        page.wait_for_function(
+            f"document.querySelector('[data-camera=\"{cam}\"] img').naturalWidth === 640")
+        assert page.evaluate(
+            f"document.querySelector('[data-camera=\"{cam}\"] img').naturalHeight") == 480
+        src = page.evaluate(f"document.querySelector('[data-camera=\"{cam}\"] img').src")
+        assert f"/api/stream/{cam}?token=" in src
+    # The status shows the server's frame rate.
+    page.wait_for_function("parseFloat(document.getElementById('st-fps').textContent) > 20",
+                           timeout=10_000)
+    # The pictures change: move the spot and watch both images.
+    before = {cam: frame_signature(page, cam) for cam in ("left", "right")}
+    server.post("/api/target", {"camera": "left", "u": 360.0, "v": 260.0})
+
+    def changed(cam):
+        now = frame_signature(page, cam)
+        return sum(abs(a - b) for a, b in zip(now, before[cam], strict=True)) > 0
+
+    for cam in ("left", "right"):
+        wait_until(lambda cam=cam: changed(cam), 10.0, what=f"the {cam} image to change")
+
+
+# -- click mapping (pure function) ----------------------------------------------------------------
+
+def test_client_to_image_mapping(page):
+    out = page.evaluate(
+        """() => {
+            const f = window.consoleDebug.clientToImage;
+            const rect = {left: 100, top: 50, width: 324, height: 244};
+            const border = {left: 2, top: 2, right: 2, bottom: 2};
+            const size = {width: 640, height: 480};
+            return [f(102, 52, rect, border, size),        // content corner
+                    f(102 + 160, 52 + 120, rect, border, size),  // content centre
+                    f(424 - 2, 294 - 2, rect, border, size)];    // opposite corner
+        }""")
+    assert out[0] == pytest.approx({"u": -0.5, "v": -0.5})
+    assert out[1] == pytest.approx({"u": 319.5, "v": 239.5})
+    assert out[2] == pytest.approx({"u": 639.5, "v": 479.5})
+    # Round trip on the live pane and against the Python mapping.
+    geom = pane_geometry(page, "left")
+    assert geom["w"] == 640 and geom["h"] == 480
+    assert geom["bl"] > 0, "the pane has a CSS border: the mapping must account for it"
+    x, y = image_to_client(geom, *TARGET_UV)
+    back = page.evaluate(f"window.consoleDebug.paneClientToImage('left', {x}, {y})")
+    assert (back["u"], back["v"]) == pytest.approx(TARGET_UV, abs=1e-6)
+
+
+# -- 3. click = desired spot ----------------------------------------------------------------------
+
+def test_click_sets_target_and_spot_reaches_it(page, server: ConsoleServer):
+    geom = pane_geometry(page, "left")
+    x, y = image_to_client(geom, *TARGET_UV)
+    page.mouse.click(x, y)
+    st = wait_until(lambda: (s := server.get("/api/state"))["targets"]["left"] and s, 5.0,
+                    what="the target to be set")
+    tgt = uv(st["targets"]["left"])
+    assert dist(tgt, TARGET_UV) < 1.0, f"target {tgt} vs clicked pixel {TARGET_UV}"
+    assert st["targets"]["right"] is not None, "stereo: the match in the right image is set"
+
+    def reached():
+        s = server.get("/api/state")
+        return s if (s["error_px"] is not None and s["error_px"] < 0.5
+                     and s["spots"]["left"] is not None) else None
+
+    try:
+        st = wait_until(reached, 10.0, interval_s=0.2, what="error_px < 0.5")
+    except AssertionError as exc:
+        raise AssertionError(str(exc) + spot_lost_note(server)) from None
+    assert dist(uv(st["spots"]["left"]), TARGET_UV) < 1.0
+    # The overlay knows the target too; the status shows the small error.
+    page.wait_for_function("parseFloat(document.getElementById('st-error').textContent) < 0.5")
+    page.wait_for_function(
+        "['servoing', 'converged'].includes(document.getElementById('st-servo').dataset.state)")
+
+
+# -- 4. drawn path: preview, follow --------------------------------------------------------------
+
+def _choose_path(server: ConsoleServer, speed: float) -> tuple[list, dict]:
+    reasons = []
+    for pts in L_PATHS:
+        try:
+            res = server.post("/api/path", {"camera": "left", "points": [list(p) for p in pts],
+                                            "speed_px_s": speed, "preview": True})
+            return pts, res
+        except ApiError as exc:
+            reasons.append(f"{pts}: {exc.detail}")
+    pytest.fail("no candidate L path accepted by the console:\n" + "\n".join(reasons))
+
+
+def test_drawn_path_previewed_and_followed(page, server: ConsoleServer):
+    speed = 100.0
+    pts, _ = _choose_path(server, speed)
+    page.fill("#in-speed", str(speed))
+    geom = pane_geometry(page, "left")
+    c = [image_to_client(geom, *p) for p in pts]
+    page.mouse.move(*c[0])
+    page.mouse.down()
+    page.mouse.move(*c[1], steps=25)
+    page.mouse.move(*c[2], steps=15)
+    page.mouse.up()
+
+    # Preview: drawn dashed, nothing started yet.
+    prev = page.wait_for_function(
+        "(() => { const p = window.consoleDebug.state().preview; return p && p.result; })()",
+        timeout=10_000).json_value()
+    assert prev["preview"] is True
+    assert 140 < prev["length_px"] < 175, prev["length_px"]
+    left = prev["paths"]["left"]
+    assert dist(left[0], pts[0]) < 1.5 and dist(left[-1], pts[-1]) < 1.5, (left[0], left[-1])
+    assert prev["paths"]["right"] and len(prev["paths"]["right"]) == len(left)
+    assert server.get("/api/state")["pending_goals"] == 0, "a preview must not start anything"
+    follow = page.locator("#btn-follow")
+    assert follow.is_enabled()
+    t0 = server.get("/api/state")["t"]
+    follow.click()
+    page.wait_for_function("document.getElementById('btn-follow').disabled")
+
+    # Follow the telemetry until converged at the path end.
+    end = tuple(left[-1])
+    spots: list[tuple[float, float]] = []
+    last_t = t0
+    deadline = time.monotonic() + 25.0
+    final = None
+    while time.monotonic() < deadline:
+        recs = server.get(f"/api/telemetry?since={last_t}&max_records=5000")["records"]
+        for r in recs:
+            last_t = max(last_t, r["t"])
+            s = r["spots"]["left"]
+            if s is not None:
+                spots.append((s["u"], s["v"]))
+            if (r["servo"] == "converged" and r["targets"]["left"] is not None
+                    and dist(uv(r["targets"]["left"]), end) < 0.5):
+                final = r
+        if final is not None:
+            break
+        time.sleep(0.3)
+    if final is None:
+        raise AssertionError("the servo did not converge at the path end within 25 s"
+                             + spot_lost_note(server))
+    assert dist(uv(final["spots"]["left"]), end) < 1.0
+    # It went through the path: by the corner (the look-ahead of 1/gain s rounds it off a
+    # little), and close to the polyline from its start on.
+    corner = min(dist(s, pts[1]) for s in spots)
+    assert corner < 8.0, f"the spot passed {corner:.1f} px from the corner"
+    k0 = next(i for i, s in enumerate(spots) if dist(s, left[0]) < 1.5)
+    off = max(point_to_polyline(s, left) for s in spots[k0:])
+    assert off < 6.0, f"the spot left the path by {off:.1f} px"
+    print(f"path: corner passed at {corner:.2f} px, max deviation {off:.2f} px, "
+          f"{len(spots)} spot samples")
+    page.wait_for_function("document.getElementById('st-servo').dataset.state === 'converged'")
+
+
+# -- 5. the viser 3D view -------------------------------------------------------------------------
+
+@pytest.mark.viser
+def test_viser_iframe_connects(page, server: ConsoleServer):
+    info = server.get("/api/info")
+    assert info["viser_url"] == f"http://127.0.0.1:{server.viser_port}"
+    iframe = page.locator("#viser")
+    assert iframe.get_attribute("src").rstrip("/") == info["viser_url"]
+    assert page.locator("#viser-link").get_attribute("href").rstrip("/") == info["viser_url"]
+    frame = iframe.element_handle().content_frame()
+    assert frame is not None
+    # The client is loaded, no longer "Connecting...", and shows GUI text the console's
+    # server sent over viser's websocket.
+    frame.wait_for_function(
+        """() => {
+            const t = document.body ? document.body.innerText : '';
+            return t.includes('Click the tissue') && !t.includes('Connecting...');
+        }""",
+        timeout=60_000)
+    frame.wait_for_selector("canvas", state="attached", timeout=30_000)
+
+
+# -- 6. STOP -------------------------------------------------------------------------------------
+
+def test_stop_button_stops(page, server: ConsoleServer):
+    server.post("/api/target", {"camera": "left", "u": STOP_TARGET_UV[0],
+                                "v": STOP_TARGET_UV[1]})
+    wait_until(lambda: (s := server.get("/api/state"))["pending_goals"] >= 1
+               and s["servo"] != "idle", 5.0, what="the servo to run towards a goal")
+    page.wait_for_function("document.getElementById('st-servo').dataset.state !== 'idle'")
+    page.click("#btn-estop")
+
+    def stopped():
+        s = server.get("/api/state")
+        return s if s["servo"] == "idle" and s["pending_goals"] == 0 else None
+
+    st = wait_until(stopped, 3.0, what="servo idle with no goals")
+    assert st["enabled"] is False
+    page.wait_for_function("document.getElementById('st-servo').dataset.state === 'idle'")
+    page.wait_for_function("document.getElementById('st-goals').textContent === '0'")
+
+
+# -- extras: refused commands, click tools, mono mode, token ---------------------------------------
+
+def test_refused_click_shows_reason(page, server: ConsoleServer):
+    # The right edge of the left image sees no tissue through the auxiliary mirror.
+    geom = pane_geometry(page, "left")
+    page.mouse.click(*image_to_client(geom, 620.0, 240.0))
+    err = page.locator("#last-error")
+    err.wait_for(state="visible")
+    assert "not visible" in err.inner_text()
+    assert server.get("/api/state")["pending_goals"] == 0
+
+
+def test_target_list_and_undo(page, server: ConsoleServer):
+    page.check('input[name="tool"][value="targets"]')
+    geom = pane_geometry(page, "left")
+    for p in LIST_TARGETS_UV:
+        page.mouse.click(*image_to_client(geom, *p))
+    page.wait_for_function("window.consoleDebug.state().targetList.points.length === 3")
+    page.click("#btn-undo")  # drops the last local point, nothing sent
+    page.wait_for_function("window.consoleDebug.state().targetList.points.length === 2")
+    assert server.get("/api/state")["pending_goals"] == 0
+    page.click("#btn-visit")
+    st = wait_until(lambda: (s := server.get("/api/state"))["pending_goals"] == 2 and s, 5.0,
+                    what="two queued targets")
+    assert dist(uv(st["targets"]["left"]), LIST_TARGETS_UV[0]) < 1.0
+    page.click("#btn-undo")  # nothing drawn: drops the last queued goal on the server
+    wait_until(lambda: server.get("/api/state")["pending_goals"] == 1, 5.0,
+               what="one goal after undo")
+    page.click("#btn-clear")
+    wait_until(lambda: server.get("/api/state")["pending_goals"] == 0, 5.0,
+               what="no goals after clear")
+
+
+def test_mono_mode_hides_right_pane(page, server: ConsoleServer):
+    try:
+        page.select_option("#sel-mode", "mono")
+        page.wait_for_function(
+            "document.querySelector('[data-camera=\"right\"]').hidden === true")
+        assert page.locator('[data-camera="right"]').is_hidden()
+        assert page.locator('[data-camera="left"]').is_visible()
+        wait_until(lambda: server.get("/api/config")["mode"] == "mono", 5.0, what="mono mode")
+        page.select_option("#sel-mode", "stereo")
+        page.wait_for_function(
+            "document.querySelector('[data-camera=\"right\"]').hidden === false")
+        wait_ready(page)
+    finally:
+        server.patch("/api/config", {"mode": "stereo"})
+
+
+@pytest.mark.no_autoload
+def test_missing_and_wrong_token(page, server: ConsoleServer):
+    page.goto(server.base_url + "/")
+    banner = page.locator("#auth-banner")
+    banner.wait_for(state="visible")
+    assert "No access token" in banner.inner_text()
+    page.goto(server.base_url + "/?token=not-the-right-token")
+    banner.wait_for(state="visible")
+    page.wait_for_function(
+        "document.getElementById('auth-message').textContent.includes('rejected')")
+    # Pasting the right token recovers.
+    page.fill("#token-input", server.token)
+    page.click("#token-form button[type=submit]")
+    banner.wait_for(state="hidden")
+    wait_ready(page)
+
+
+def _overlay_alpha(page, camera: str, points) -> list[int]:
+    return page.evaluate(
+        """([cam, pts]) => {
+            const c = document.querySelector(`[data-camera="${cam}"] canvas`);
+            const ctx = c.getContext('2d');
+            return pts.map(([u, v]) => {
+                const x = Math.round(u + 0.5), y = Math.round(v + 0.5);
+                let a = 0;  // max alpha in a 3x3 neighbourhood
+                const d = ctx.getImageData(x - 1, y - 1, 3, 3).data;
+                for (let i = 3; i < d.length; i += 4) a = Math.max(a, d[i]);
+                return a;
+            });
+        }""",
+        [camera, [list(p) for p in points]],
+    )
+
+
+def test_cursor_epipolar_line_in_other_image(page, server: ConsoleServer):
+    F = server.get("/api/info")["F_left_right"]
+    p = (300.0, 300.0)
+    geom = pane_geometry(page, "left")
+    page.mouse.move(*image_to_client(geom, *p))
+    a, b, c = (sum(F[i][j] * x for j, x in enumerate((p[0], p[1], 1.0))) for i in range(3))
+    assert abs(b) > abs(a), "expected a roughly horizontal epipolar line"
+    on_line = [(u, -(a * u + c) / b) for u in range(100, 540, 4)]
+    page.wait_for_function("window.consoleDebug.state().telemetry !== null")
+    page.wait_for_timeout(200)  # a few animation frames
+    alpha = _overlay_alpha(page, "right", on_line)
+    drawn = sum(1 for x in alpha if x > 0) / len(alpha)
+    assert drawn > 0.4, f"epipolar line l = F p not drawn in the right image ({drawn:.0%})"
+    page.mouse.move(5, 5)  # leave the panes: the line goes away
+    page.wait_for_timeout(200)
+    alpha = _overlay_alpha(page, "right", on_line)
+    assert sum(1 for x in alpha if x > 0) / len(alpha) < 0.1
+
+
+def test_shift_click_corrects_the_match(page, server: ConsoleServer):
+    geom_l, geom_r = pane_geometry(page, "left"), pane_geometry(page, "right")
+    with page.expect_response("**/api/target") as first:
+        page.mouse.click(*image_to_client(geom_l, *TARGET_UV))
+    matched = first.value.json()["targets"]["right"]
+    corrected = (matched["u"] + 2.0, matched["v"] + 1.0)
+    page.keyboard.down("Shift")
+    with page.expect_response("**/api/target") as second:
+        page.mouse.click(*image_to_client(geom_r, *corrected))
+    page.keyboard.up("Shift")
+    res = second.value
+    assert res.ok, res.text()
+    assert res.request.post_data_json["correct"] is True
+    right = res.json()["targets"]["right"]
+    assert dist((right["u"], right["v"]), corrected) < 1.0
+    left = res.json()["targets"]["left"]
+    assert dist((left["u"], left["v"]), TARGET_UV) < 1.0, "the lead target must not move"
+
+
+# -- last: shutdown with a browser attached --------------------------------------------------------
+
+def test_console_shuts_down_cleanly_with_page_open(page, server: ConsoleServer):
+    """SIGTERM while a console page is open (MJPEG streams and the WebSocket live): the
+    process must exit promptly and cleanly (its clean-up ran: mirror held, 3D view closed)
+    and free both ports. The page then reports the lost link."""
+    wait_ready(page)
+    out = server.stop(timeout_s=10.0)
+    assert out["returncode"] == 0, (
+        f"the console exited with code {out['returncode']} (-15: killed by the re-raised "
+        f"SIGTERM, so main()'s clean-up did not run)")
+    assert "Laser console stopped." in server.log_text(), "main()'s clean-up did not run"
+    page.wait_for_function("document.getElementById('conn').dataset.state === 'closed'")
