@@ -62,7 +62,11 @@ class ConsoleOptions:
     jpeg_quality: int = 80
     history_s: float = 6.0
     specular: bool = True
-    match_min_score: float = 0.6
+    match_min_score: float = 0.3
+    # Stereo matches are searched within this distance of the clicked pixel along the
+    # epipolar line: both cameras aim at the fold, so the tissue's depth range maps to a
+    # small disparity range (measured -8..+15 px on the Table II bench).
+    match_search_px: float = 40.0
     max_path_points: int = 2000
     max_speed_px_s: float = 2000.0
     path_step_px: float = 2.0
@@ -282,7 +286,7 @@ class Console:
 
         return {
             "mode": cfg.mode,
-            "servo": tel.state if tel else self.loop.state,
+            "servo": self.loop.state,  # live: a stop shows at once, not one period later
             "law": cfg.law,
             "gain": cfg.gain,
             "tolerance_px": cfg.tolerance_px,
@@ -334,7 +338,8 @@ class Console:
         if self.loop.config.mode == "stereo":
             other = self._other(camera)
             m = match_along_epipolar(frames[camera], uv, frames[other], self._F_pixels(camera),
-                                     search_centre_px=uv, search_half_px=90.0)
+                                     search_centre_px=uv,
+                                     search_half_px=self.options.match_search_px)
             if m is None or m.score < self.options.match_min_score:
                 score = "none" if m is None else f"{m.score:.2f}"
                 raise CommandError(409, f"no stereo match for the {label} in the {other} "

@@ -12,7 +12,7 @@ from .mirror import TipTiltGeometry
 __all__ = ["beam_direction_for_targets", "field_of_view_mask", "mirror_angles_for"]
 
 
-def field_of_view_mask(image: np.ndarray, *, min_level: int = 45) -> np.ndarray:
+def field_of_view_mask(image: np.ndarray, *, min_level: int = 40) -> np.ndarray:
     """Boolean (H, W) mask of the pixels that show lit tissue through the auxiliary mirror.
 
     Outside the mirror's aperture the camera sees the dark endoscope housing, and past the

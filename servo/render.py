@@ -76,7 +76,7 @@ def render_background(rig: Rig, cam: Camera, cfg: RenderConfig,
     path = np.nan_to_num(t1) + np.nan_to_num(t2)
     falloff = (53.0 / np.maximum(path, 1.0)) ** 2
     cos_off = dirs @ cam.w_T_c[:3, 2]
-    shade = (0.35 + 0.75 * lambert) * falloff * cos_off**4
+    shade = 0.75 * (0.35 + 0.75 * lambert) * falloff * cos_off**4
     shade = np.clip(shade, 0.0, 1.25).reshape(h, w, 1).astype(np.float32)
     out = img.astype(np.float32) * shade
     out[~hit.reshape(h, w)] = _DEEP_LEVEL

@@ -91,7 +91,7 @@ def test_page_is_served_without_token(client):
 
 
 def test_state_has_the_documented_fields(client):
-    s = _state(client)
+    s = _wait(client, lambda s: s["loop_hz"] > 0 and s["fps"] > 0)
     for k in ("mode", "servo", "law", "gain", "spots", "targets", "error_px", "loop_hz",
               "fps", "t"):
         assert k in s
