@@ -50,6 +50,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                     help="viser 3D view port (default 8080; 0 = any free port)")
     ap.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
     ap.add_argument("--mode", choices=["mono", "stereo"], default="stereo")
+    ap.add_argument("--specular", action="store_true",
+                    help="render specular highlights on the simulated tissue")
     ap.add_argument("--token", default=os.environ.get("LASER_CONSOLE_TOKEN"),
                     help="access token (default: $LASER_CONSOLE_TOKEN, else a random one)")
     args = ap.parse_args(argv)
@@ -113,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not _is_loopback(args.host):
         log.warning("binding %s: the console is reachable from the network; protect the "
                     "token", args.host)
-    console = Console(ConsoleOptions(mode=args.mode))
+    console = Console(ConsoleOptions(mode=args.mode, specular=args.specular))
     view = publisher = None
     viser_url = None
     if not args.no_viser:

@@ -43,6 +43,13 @@ __all__ = ["CommandError", "Console", "ConsoleOptions"]
 Camera = Literal["left", "right"]
 
 
+def _running_median(values: np.ndarray, width: int) -> np.ndarray:
+    """Running median (N, k) over ``width`` rows, shrinking at the ends."""
+    half = width // 2
+    return np.array([np.median(values[max(0, i - half):i + half + 1], axis=0)
+                     for i in range(len(values))])
+
+
 class CommandError(Exception):
     """A command that cannot be carried out; ``status`` is the HTTP status to answer."""
 
@@ -61,7 +68,7 @@ class ConsoleOptions:
     camera_fps: float = 30.0
     jpeg_quality: int = 80
     history_s: float = 6.0
-    specular: bool = True
+    specular: bool = False  # optional wet-tissue highlights (laser-console --specular)
     match_min_score: float = 0.3
     # Stereo matches are searched within this distance of the clicked pixel along the
     # epipolar line: both cameras aim at the fold, so the tissue's depth range maps to a
@@ -462,9 +469,12 @@ class Console:
             for k in idx:
                 pix = self._resolve(camera, lead[k], frames, label=f"path point {k}")
                 matched.append(pix[other])
-            matched_a = np.array(matched)
-            paths[other] = np.column_stack([np.interp(np.arange(len(lead)), idx, matched_a[:, j])
-                                            for j in range(2)])
+            # The disparity varies smoothly along a path: a running median over the matched
+            # offsets rejects the odd wrong match before interpolating.
+            offsets = np.array(matched) - lead[idx]
+            offsets = _running_median(offsets, 5)
+            paths[other] = lead + np.column_stack(
+                [np.interp(np.arange(len(lead)), idx, offsets[:, j]) for j in range(2)])
         else:
             for k in range(0, len(lead), 4):
                 self._resolve(camera, lead[k], frames, label=f"path point {k}")

@@ -119,12 +119,14 @@ class LeadGoal:
     the laser itself so the pair stays epipolar-consistent.
 
     Far from the goal the follower aims at its stereo match (``inner``'s follower pixels, from
-    :func:`servo.matching.match_along_epipolar`), which keeps both image paths straight. Once
-    the lead error is under ``refine_px`` the follower's desired pixel becomes the projection
-    of its current spot onto the epipolar line (``F_lead_follower``) of the lead's desired
-    pixel: that asks only that the spot lie on the lead's line of sight, which is what "the
-    same 3D point" means. A match error along the line (a depth error) then cannot leave the
-    two images fighting, and both errors vanish when the lead error does.
+    :func:`servo.matching.match_along_epipolar`), which keeps both image paths straight. As
+    the lead error falls under ``refine_px`` the follower's desired pixel slides (linearly in
+    the lead error) to the projection of its current spot onto the epipolar line
+    (``F_lead_follower``) of the lead's desired pixel: that asks only that the spot lie on
+    the lead's line of sight, which is what "the same 3D point" means. A match error along
+    the line (a depth error) then cannot leave the two images fighting in an equilibrium
+    away from the goal, and both errors vanish when the lead error does. Paths are refined
+    only at their end point.
 
     Parameters
     ----------
@@ -139,7 +141,7 @@ class LeadGoal:
     lead: str
     follower: str
     F_lead_follower: np.ndarray
-    refine_px: float = 3.0
+    refine_px: float = 20.0
     cameras: tuple[str, ...] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -153,11 +155,15 @@ class LeadGoal:
         want = self.inner.desired(t_rel_s, spots)
         lead_px, follow = want[self.lead], want[self.follower]
         lead_seen, seen = spots.get(self.lead), spots.get(self.follower)
-        if (lead_seen is not None and seen is not None
-                and np.hypot(*(np.asarray(lead_seen) - lead_px)) < self.refine_px):
-            line = self.F_lead_follower @ np.array([lead_px[0], lead_px[1], 1.0])
-            follow = _project_on_line(line / np.hypot(line[0], line[1]),
-                                      np.asarray(seen, float))
+        # While a path is still running the matched follower path is used as is (refining
+        # on the moving spot would bend the follow); at its end point the pair is refined.
+        if lead_seen is not None and seen is not None and self.inner.finished(t_rel_s):
+            weight = 1.0 - np.hypot(*(np.asarray(lead_seen) - lead_px)) / self.refine_px
+            if weight > 0:
+                line = self.F_lead_follower @ np.array([lead_px[0], lead_px[1], 1.0])
+                refined = _project_on_line(line / np.hypot(line[0], line[1]),
+                                           np.asarray(seen, float))
+                follow = follow + weight * (refined - follow)
         return {self.lead: lead_px, self.follower: follow}
 
     def finished(self, t_rel_s: float) -> bool:

@@ -24,8 +24,9 @@ def test_simulate_writes_figures_and_summary(tmp_path, mode):
     assert s["converged"] and s["final_error_px"] < 0.2
     assert abs(s["decay_rate_over_gain"] - 1.0) < 0.1
     assert max(s["max_line_deviation_px"].values()) < 1.0
-    for name in ["error.png", "velocity.png", "image_left.png", "summary.json"]:
-        assert (out / name).stat().st_size > 1000
+    for name in ["error.png", "velocity.png", "image_left.png"]:
+        assert (out / name).stat().st_size > 10_000
+    assert json.loads((out / "summary.json").read_text())["converged"]
     assert (out / "image_right.png").exists() == (mode == "stereo")
 
 

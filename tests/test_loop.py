@@ -16,7 +16,9 @@ from ._runs import random_move
 
 @pytest.fixture(scope="module")
 def bench_and_cal():
-    bench = SimulatedBench(render=RenderConfig(specular=True))
+    # No specular streaks here: a spot driven onto a highlight is (rightly) reported lost,
+    # which tests/test_detect.py covers; these tests are about the loop.
+    bench = SimulatedBench(render=RenderConfig(specular=False))
     return bench, bench.calibrate()
 
 
@@ -31,7 +33,7 @@ def test_rendered_loop_converges_under_0p2_px(bench_and_cal, mode, law):
     """Images + noise + detector + estimated F: the true spot ends < 0.2 px from the
     target in every camera of the mode, from several random starts."""
     bench, cal = bench_and_cal
-    rng = np.random.default_rng(hash((mode, law)) % 2**32)
+    rng = np.random.default_rng([len(mode), len(law)])  # reproducible per case
     for _ in range(3):
         q0, target = random_move(bench.rig, rng, min_px=60.0, limit_rad=0.06)
         bench.driver.command_angles(q0)

@@ -1,0 +1,1229 @@
+"""Sub-pixel detection and tracking of the laser aiming spot.
+
+The spot is a Gaussian-like blob (sigma ~1.2-5 px, possibly elliptical, often saturated in its
+core) in one channel of an 8-bit image: the green channel of a BGR frame by default, or the
+image itself for a grayscale frame.  Pixel convention (OpenCV's): (0, 0) is the *centre* of the
+top-left pixel, ``u`` is the column (x) and ``v`` the row (y).
+
+Method
+------
+Candidates (full frame)
+    The signal channel is decimated 2x and a white top-hat (image minus its morphological
+    opening by a square larger than the biggest spot) keeps only bright structures smaller than
+    a spot: it is blind to illumination gradients, vignetting, large texture blotches and dark
+    vessels.  Its peaks are taken in decreasing order; each structure is flood-filled away so
+    that the next peak is a different one, and obvious non-spots (too big, too elongated, no
+    contrast against a ring around them) are dropped before any measurement.  A candidate is
+    centred on its core (above half its peak), or on the core's thickest part when a
+    highlight is attached to it.
+Measurement (full resolution, in a small window around a candidate)
+    * Local background: a plane through the medians of the four 2-px window borders (robust to
+      a vessel or highlight crossing the border; a strip covered by one is left out), then
+      subtracted.  A window reaching a black region is rejected.
+    * Weights ``clip(S - lo, 0, hi - lo)`` of the background-subtracted signal ``S``, with
+      ``lo``/``hi`` fixed fractions of the peak: a saturated core becomes a flat plateau, so the
+      level sets of a symmetric spot stay symmetric and the centroid is unbiased whatever the
+      spot size, the saturation or the texture under the core.  Only the 4-connected blob
+      above ``lo`` around the peak counts, so noise and other structures in the window do not;
+      a lopsided blob (a highlight or a ridge touching the spot) is first reduced to its part
+      that is point-symmetric about the spot's centre.
+    * Weighted centroid and second moments (orientation, elongation); the equivalent Gaussian
+      sigma and amplitude come from the weights of the lower and upper half of the ``lo..hi``
+      band, which does not need the (unknown, when saturated) true amplitude.
+    * Gates: contrast, SNR, isolated blob, size, elongation, compactness and point symmetry
+      (specular streaks, a spot merged with a highlight) and, for colour images, the excess of
+      the signal channel over the two others (white highlights).
+    * The measurement is repeated once in a window centred on the estimate and sized from the
+      spot (reaching where it fades into the noise) when the first window was not.
+Tracking
+    :meth:`SpotDetector.detect` first measures the spot where the track predicts it (last
+    position plus last motion, window sized from the last spot), then runs the candidate
+    search on a small crop around the last position, and falls back to the full frame when
+    both yield nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+__all__ = ["Spot", "SpotDetector"]
+
+# Width of the window border used to estimate the local background plane.
+_RING_PX = 2
+# Weight band of the centroid, as fractions of the background-subtracted peak.  hi stays well
+# below 1 so that a saturated plateau tilted by the illumination gradient is entirely clipped.
+# lo is lower for small spots: their sampled centroid is less biased with a wider support, and
+# the texture under them matters less (its effect grows as sigma^2).
+_LO_FRAC = 0.25
+_LO_FRAC_SMALL = 0.1
+_SMALL_SIGMA_PX = (1.5, 3.0)  # lo goes from _LO_FRAC_SMALL to _LO_FRAC over this range
+_HI_FRAC = 0.8
+# The band must also start clear of the noise, in background noise sigmas.
+_LO_NOISE_SIGMAS = 3.0
+# Minimum peak / background noise.
+_MIN_SNR = 5.0
+# The measurement window reaches where the spot falls to this level (grey levels), so that its
+# border is clear of the spot but as close as possible: texture under the spot that the border
+# plane does not follow grows with the window.  Bounded in sigmas along the major axis.
+_TAIL_LEVEL = 0.5
+_WINDOW_SIGMAS_MIN = 3.0
+_WINDOW_SIGMAS = 4.5
+# Peak search half size around a seed (px).
+_CORE_HALF_PX = 3
+# A first measurement this close to its window's centre and size is final (px): the border is
+# still clear of the spot and a second pass would not change the result measurably.
+_RECENTRE_TOLERANCE_PX = 1
+_RESIZE_TOLERANCE_PX = 3
+# ... and with a lower weight level this close (fraction of the peak).
+_LO_TOLERANCE = 0.08
+# Four border strips whose medians disagree with a plane by more than this many noise sigmas
+# (or grey levels) mean one strip is covered by something (a streak, a black region).
+_INCONSISTENT_SIGMAS = 3.0
+_INCONSISTENT_MIN = 2.0
+# A three-strip plane replaces the four-strip one when it fits the border this much better.
+_THREE_SIDE_GAIN = 0.7
+# Allowed excess of `_spread_ratio` over that of an unsaturated Gaussian (the largest for a
+# Gaussian: saturation makes it more compact); spots measure within +0.04, crossing
+# highlights ~+0.15.
+_SPREAD_MARGIN = 0.08
+# A blob more lopsided than this (`_skewness`) is made point-symmetric before weighting.
+_SYMMETRIZE_ABOVE = 0.12
+# Bound on `_skewness` (Spot.asymmetry): spots measure < 0.18 (sigma 1.2-5 px, up to 15x
+# saturated), up to ~0.3 when a vessel crosses a faint one; a spot merged with a highlight
+# measures 0.15-1.2, and above 0.3 its centroid is off by 0.5-12 px.
+_MAX_SKEWNESS = 0.3
+# Early colour gate on the peak pixel alone, as a fraction of min_channel_excess (lenient: a
+# saturated spot core with crosstalk is less pure than the spot as a whole).
+_PEAK_EXCESS_FRAC = 0.5
+# A channel at or above this level is taken as clipped (its colour is not measurable); the
+# early gate keeps clear of it (a strong spot's near-white core is noisy).
+_CLIPPED_LEVEL = 250
+_EARLY_CLIP_LEVEL = 230
+# Top-hat candidates start at this fraction of min_contrast, below the top-hat of a small spot
+# even after 2x decimation.
+_CANDIDATE_FRAC = 0.7
+# A candidate structure is zeroed down to this fraction of the candidate threshold, so that
+# its fringe does not come back as further candidates.
+_REGION_FRAC = 0.9
+# Largest candidate structure, in measurement window half sizes (a saturated spot at its
+# largest and most elongated spans ~1.2).
+_MAX_EXTENT_HALVES = 1.3
+# Candidate regions more elongated than this (times max_elongation) are not even measured.
+_PRESCREEN_ELONGATION_FACTOR = 1.5
+# Cheap check before measuring: contrast of a candidate's peak over the median of 8 points on
+# a square ring this far (search pixels) outside it, as a fraction of min_contrast.  It drops
+# the top-hat's false peaks beside dark vessels, where the opening underestimates the tissue.
+_PRECHECK_GAP_PX = 2
+_PRECHECK_FRAC = 0.5
+_DECIMATION = 2
+# A blob cut by its window is measured again in a larger one only if it fills this fraction
+# of its bounding box (an ellipse fills pi / 4).
+_COMPACT_FILL = 0.55
+# The thick part of a region: pixels at least this fraction as deep as its deepest one.
+_THICK_FRAC = 0.6
+# Candidates measured in a tracking window.
+_ROI_CANDIDATES = 3
+_MAD_TO_SIGMA = 1.4826
+# Pixels this dark are outside the aperture (lit tissue is far brighter, even in a vessel).
+_BLACK_LEVEL = 15.0
+_MAX_BLACK_FRAC = 0.05
+_MASK_FLAGS = 4 | cv2.FLOODFILL_FIXED_RANGE | cv2.FLOODFILL_MASK_ONLY | (1 << 8)
+_FILL_FLAGS = 4 | cv2.FLOODFILL_FIXED_RANGE | (1 << 8)
+
+
+@dataclass(frozen=True)
+class Spot:
+    """A detected laser spot.
+
+    Attributes
+    ----------
+    u, v : float
+        Sub-pixel centre (px): column and row, (0, 0) at the centre of the top-left pixel.
+    size_px : float
+        Equivalent Gaussian sigma of the spot (px), ``det(cov_px2) ** 0.25``.
+    confidence : float
+        Detection quality in 0..1 (contrast, SNR, roundness, colour purity).
+    peak : float
+        Peak level above the local background (grey levels; saturation limits it).
+    amplitude : float
+        Amplitude of the equivalent Gaussian above the local background (grey levels);
+        above ``peak`` when the spot is saturated.
+    area_px : float
+        Number of pixels in the measured blob (above the lower weight level).
+    cov_px2 : tuple of float
+        Equivalent Gaussian covariance ``(c_uu, c_uv, c_vv)`` (px^2).
+    elongation : float
+        Ratio of major to minor axis (>= 1).
+    asymmetry : float
+        Normalised third moment of the centroid weights: 0 for a point-symmetric spot.
+    noise : float
+        Robust standard deviation of the local background residual (grey levels).
+    """
+
+    u: float
+    v: float
+    size_px: float
+    confidence: float
+    peak: float
+    amplitude: float = 0.0
+    area_px: float = 0.0
+    cov_px2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    elongation: float = 1.0
+    asymmetry: float = 0.0
+    noise: float = 0.0
+
+    @property
+    def sigma_major_px(self) -> float:
+        """Gaussian sigma along the major axis (px)."""
+        cuu, cuv, cvv = self.cov_px2
+        half_trace = 0.5 * (cuu + cvv)
+        det = cuu * cvv - cuv * cuv
+        return math.sqrt(half_trace + math.sqrt(max(half_trace * half_trace - det, 0.0)))
+
+
+class _Geometry(NamedTuple):
+    """Index and coordinate tables of a rows x cols measurement window (cached)."""
+
+    dx: np.ndarray  # column coordinates from the window centre
+    dy: np.ndarray  # row coordinates from the window centre
+    strips: np.ndarray | None  # (4, n) flat indices of top/bottom/left/right strips if square
+    strips_tb: np.ndarray  # (2, n) top and bottom strips (corners excluded)
+    strips_lr: np.ndarray  # (2, m) left and right strips (corners excluded)
+    ring: np.ndarray  # flat indices of the whole border
+    ring_design: np.ndarray  # (3, ring size): 1, x, y of the border pixels
+    ring_mask: np.ndarray  # uint8 mask of the border
+    half_x: float  # distance from the centre to the left/right strip centres
+    half_y: float  # same for the top/bottom strips
+
+
+class SpotDetector:
+    """Sub-pixel laser spot detector with ROI tracking.
+
+    Parameters
+    ----------
+    channel : int or None, optional
+        Channel of a 3-channel (BGR) image holding the spot; None means green (1).  A 2D image
+        is always used as is.
+    min_contrast : float, optional
+        Minimum peak above the local background (grey levels).
+    min_size_px, max_size_px : float, optional
+        Accepted range of the equivalent Gaussian sigma (px).
+    max_elongation : float, optional
+        Maximum major/minor axis ratio; specular streaks are more elongated.
+    min_channel_excess : float, optional
+        Colour images only: minimum weighted fraction of the spot signal by which the spot
+        channel exceeds the two others (relative to their local backgrounds).  White specular
+        highlights score ~0, the green spot ~0.8.  0 disables the test.
+    roi_half_px : int, optional
+        Half size of the tracking search window (px).
+    max_candidates : int, optional
+        Maximum number of full-frame candidates measured per frame (bounds the worst-case time).
+
+    Raises
+    ------
+    ValueError
+        If an argument is out of range; the message names it.
+
+    Notes
+    -----
+    A spot is reported only when its whole blob and a background border around it (3 to 4.5
+    sigma from the centre) lie in the image, clear of black regions, highlights or other
+    spots; otherwise the detector returns None rather than a biased position.
+    """
+
+    def __init__(
+        self,
+        *,
+        channel: int | None = None,
+        min_contrast: float = 40.0,
+        min_size_px: float = 0.8,
+        max_size_px: float = 6.0,
+        max_elongation: float = 2.0,
+        min_channel_excess: float = 0.3,
+        roi_half_px: int = 32,
+        max_candidates: int = 6,
+    ) -> None:
+        if channel is not None and (_not_int(channel) or channel not in (0, 1, 2)):
+            raise ValueError(f"channel must be None, 0, 1 or 2, got {channel!r}")
+        _check_real("min_contrast", min_contrast, low=1.0, high=255.0)
+        _check_real("min_size_px", min_size_px, low=0.3, high=50.0)
+        _check_real("max_size_px", max_size_px, low=min_size_px, high=50.0)
+        _check_real("max_elongation", max_elongation, low=1.0, high=100.0)
+        _check_real("min_channel_excess", min_channel_excess, low=0.0, high=0.99)
+        _check_int("roi_half_px", roi_half_px, low=4)
+        _check_int("max_candidates", max_candidates, low=1)
+        self.channel = channel
+        self.min_contrast = float(min_contrast)
+        self.min_size_px = float(min_size_px)
+        self.max_size_px = float(max_size_px)
+        self.max_elongation = float(max_elongation)
+        self.min_channel_excess = float(min_channel_excess)
+        self.roi_half_px = int(roi_half_px)
+        self.max_candidates = int(max_candidates)
+        # The opening must flatten the largest spot: a square 3.5 sigma wide keeps < 5 % of it.
+        side_full_px = _odd(math.ceil(3.5 * self.max_size_px))
+        side_dec_px = _odd(math.ceil(side_full_px / _DECIMATION))
+        self._kernel_full = cv2.getStructuringElement(cv2.MORPH_RECT, (side_full_px,) * 2)
+        self._kernel_dec = cv2.getStructuringElement(cv2.MORPH_RECT, (side_dec_px,) * 2)
+        self._kernels: dict[int, np.ndarray] = {}
+        self._half_min_px = 2 * _RING_PX + 2
+        major_px = self.max_size_px * math.sqrt(self.max_elongation)
+        self._half_max_px = math.ceil(_WINDOW_SIGMAS * major_px) + _RING_PX
+        self._last: Spot | None = None
+        self._motion = (0.0, 0.0)  # last frame-to-frame displacement of the track (px)
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def last(self) -> Spot | None:
+        """The last spot returned by :meth:`detect` (None when the track is lost)."""
+        return self._last
+
+    def reset(self) -> None:
+        """Forget the track: the next :meth:`detect` searches the full frame."""
+        self._last = None
+        self._motion = (0.0, 0.0)
+
+    def detect(self, image: np.ndarray) -> Spot | None:
+        """Detect the spot, tracking it from frame to frame.
+
+        With a track, the spot is first measured directly where it is predicted (last
+        position plus last motion), then searched in a ``roi_half_px`` window around the
+        last position; a full-frame search is the fallback when both find nothing.
+        Updates the track.
+
+        Parameters
+        ----------
+        image : numpy.ndarray
+            (H, W) or (H, W, 3) uint8 image.
+
+        Returns
+        -------
+        Spot or None
+            The spot, or None when there is none (never a guess); None also drops the track.
+
+        Raises
+        ------
+        ValueError
+            If ``image`` is not a non-empty (H, W) or (H, W, 3) uint8 array.
+        """
+        signal, colour = self._prepare(image)
+        spot = None
+        last = self._last
+        if last is not None:
+            spot = self._predicted(signal, colour, last)
+            if spot is None:
+                centre = (round(last.u), round(last.v), self.roi_half_px)
+                hint = (last.sigma_major_px, last.size_px, last.amplitude)
+                spot = self._roi(signal, colour, centre, hint)
+        if spot is None:
+            spot = self.detect_full(image)
+        self._motion = (0.0, 0.0)
+        if spot is not None and last is not None:
+            self._motion = (spot.u - last.u, spot.v - last.v)
+        self._last = spot
+        return spot
+
+    def _predicted(self, signal: np.ndarray, colour: np.ndarray | None, last: Spot) -> Spot | None:
+        """Measure the spot where the track predicts it, in a window sized from the last one.
+
+        The cheapest path (no candidate search): for a spot moving smoothly it is usually a
+        single measurement.  A spot that moved further than expected is left to the ROI search.
+        """
+        du, dv = self._motion
+        u, v = round(last.u + du), round(last.v + dv)
+        half = self._window_half(last.sigma_major_px, last.amplitude)
+        return self._refine(signal, colour, (u, v, half, _lo_frac(last.size_px)), [])
+
+    def detect_full(self, image: np.ndarray) -> Spot | None:
+        """Search the whole frame; does not read or change the tracking state.
+
+        Parameters
+        ----------
+        image : numpy.ndarray
+            (H, W) or (H, W, 3) uint8 image.
+
+        Returns
+        -------
+        Spot or None
+            The most confident spot, or None.
+
+        Raises
+        ------
+        ValueError
+            If ``image`` is not a non-empty (H, W) or (H, W, 3) uint8 array.
+        """
+        signal, colour = self._prepare(image)
+        small, phase = _decimate(signal)
+        tophat = cv2.morphologyEx(small, cv2.MORPH_TOPHAT, self._kernel_dec)
+        origin = (float(_DECIMATION), phase, phase)
+        return self._search(signal, colour, (small, tophat), origin, self.max_candidates)
+
+    def detect_roi(
+        self,
+        image: np.ndarray,
+        u_px: float,
+        v_px: float,
+        half_px: int | None = None,
+        *,
+        size_px: float | None = None,
+    ) -> Spot | None:
+        """Search only a window around ``(u_px, v_px)``; does not change the tracking state.
+
+        Only the window is read from the image (no whole-frame conversion).  The measurement
+        of a spot found near the window edge may use pixels just outside it.
+
+        Parameters
+        ----------
+        image : numpy.ndarray
+            (H, W) or (H, W, 3) uint8 image.
+        u_px, v_px : float
+            Window centre (px, column and row).
+        half_px : int, optional
+            Window half size (px); default ``roi_half_px``.
+        size_px : float, optional
+            Expected major-axis sigma (px), e.g. from the previous frame: sizes the
+            measurement window directly, which usually saves a second measurement pass.
+
+        Returns
+        -------
+        Spot or None
+            The most confident spot found in the window, or None.
+
+        Raises
+        ------
+        ValueError
+            If ``image`` is invalid, or another argument is not a finite number in range.
+        """
+        signal, colour = self._prepare(image)
+        _check_real("u_px", u_px)
+        _check_real("v_px", v_px)
+        half = self.roi_half_px if half_px is None else half_px
+        _check_int("half_px", half, low=4)
+        if size_px is not None:
+            _check_real("size_px", size_px, low=0.0, high=1e3)
+        hint = None if size_px is None else (size_px, size_px, None)
+        return self._roi(signal, colour, (round(u_px), round(v_px), half), hint)
+
+    def _roi(
+        self,
+        signal: np.ndarray,
+        colour: np.ndarray | None,
+        centre: tuple[int, int, int],
+        hint: tuple[float, float, float | None] | None,
+    ) -> Spot | None:
+        """:meth:`detect_roi` on validated arguments.
+
+        ``centre = (u, v, half)``; ``hint = (sigma_major_px, size_px, amplitude or None)`` of
+        the expected spot, if known.
+        """
+        u, v, half = centre
+        height, width = signal.shape
+        x0, x1 = max(u - half, 0), min(u + half + 1, width)
+        y0, y1 = max(v - half, 0), min(v + half + 1, height)
+        if x1 - x0 < 3 or y1 - y0 < 3:
+            return None
+        crop = np.ascontiguousarray(signal[y0:y1, x0:x1])
+        window_half = size_px = None
+        kernel = self._kernel_full
+        if hint is not None:
+            sigma_major_px, size_px, amplitude = hint
+            window_half = self._window_half(sigma_major_px, amplitude)
+            # A known spot size allows a smaller (cheaper) opening; it is kept generous since
+            # the spot may have grown.
+            kernel = self._kernel(_odd(math.ceil(6.0 * sigma_major_px)))
+        tophat = cv2.morphologyEx(crop, cv2.MORPH_TOPHAT, kernel)
+        origin = (1.0, float(x0), float(y0))
+        return self._search(
+            signal,
+            colour,
+            (crop, tophat),
+            origin,
+            _ROI_CANDIDATES,
+            first=True,
+            window_half=window_half,
+            size_px=size_px,
+        )
+
+    def _kernel(self, side_px: int) -> np.ndarray:
+        """Square structuring element, at most as large as the full-resolution one (cached)."""
+        side_px = min(max(side_px, 7), self._kernel_full.shape[0])
+        kernel = self._kernels.get(side_px)
+        if kernel is None:
+            kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (side_px, side_px))
+            self._kernels[side_px] = kernel
+        return kernel
+
+    # ------------------------------------------------------------------ candidates
+
+    def _prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Validate; return the signal channel (a view) and the colour image (or None)."""
+        if not isinstance(image, np.ndarray):
+            raise ValueError(f"image must be a numpy.ndarray, got {type(image).__name__}")
+        if image.dtype != np.uint8:
+            raise ValueError(f"image must have dtype uint8, got {image.dtype}")
+        if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+            raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {image.shape}")
+        if image.shape[0] == 0 or image.shape[1] == 0:
+            raise ValueError(f"image must not be empty, got shape {image.shape}")
+        if not _row_major(image):
+            # OpenCV needs row-major pixels; views such as flips or transposes are copied.
+            image = np.ascontiguousarray(image)
+        if image.ndim == 2:
+            colour = None
+            signal = image
+        else:
+            colour = image
+            signal = image[:, :, 1 if self.channel is None else self.channel]
+        return signal, colour
+
+    def _window_half(self, sigma_major_px: float, amplitude: float | None) -> int:
+        """Measurement window half size for a spot (major-axis sigma, amplitude if known)."""
+        reach = _WINDOW_SIGMAS
+        if amplitude is not None and amplitude > _TAIL_LEVEL:
+            reach = math.sqrt(2.0 * math.log(amplitude / _TAIL_LEVEL))
+            reach = min(max(reach, _WINDOW_SIGMAS_MIN), _WINDOW_SIGMAS)
+        half = math.ceil(reach * sigma_major_px) + _RING_PX + 1
+        return _clip_int(half, self._half_min_px, self._half_max_px)
+
+    def _search(
+        self,
+        signal: np.ndarray,
+        colour: np.ndarray | None,
+        search: tuple[np.ndarray, np.ndarray],
+        origin: tuple[float, float, float],
+        max_count: int,
+        *,
+        first: bool = False,
+        window_half: int | None = None,
+        size_px: float | None = None,
+    ) -> Spot | None:
+        """Measure the top-hat peaks in decreasing order; return the most confident spot.
+
+        ``search = (base, tophat)``: the (decimated or cropped) signal and its top-hat, which
+        is consumed (candidate regions are zeroed).  ``origin = (scale, x_off, y_off)`` maps
+        their pixels to full resolution, ``u = x_off + scale * x``.  With ``first`` (a small
+        window, which holds one spot at most) the first spot found is returned.
+        ``window_half`` fixes the first measurement window (else it is sized from the
+        candidate) and ``size_px`` (the expected spot sigma) its weight band; both come from
+        the track, and then the candidates are screened by the measurement alone.
+        """
+        base, tophat = search
+        scale, x_off, y_off = origin
+        lo_frac = _LO_FRAC if size_px is None else _lo_frac(size_px)
+        threshold = _CANDIDATE_FRAC * self.min_contrast
+        best: Spot | None = None
+        blobs: list[tuple[int, int, np.ndarray]] = []
+        measured = 0
+        # Bounded: every iteration zeroes at least the peak; 4x leaves room for cheap skips.
+        for _ in range(4 * max_count):
+            _, peak, _, peak_xy = cv2.minMaxLoc(tophat)
+            if peak < threshold or measured >= max_count:
+                break
+            # When tracking, the measurement itself screens the (few) candidates.
+            seed = self._seed(base, tophat, peak, peak_xy, scale, screen=window_half is None)
+            if seed is None:
+                continue
+            cx, cy, extent = seed
+            u, v = round(x_off + scale * cx), round(y_off + scale * cy)
+            # The fringe of a structure already measured would only measure it again.
+            if any(_covers(blob, u, v) for blob in blobs):
+                continue
+            half = window_half
+            if half is None:
+                # An unsaturated core (half peak) is ~2.4 sigma wide, a saturated one wider
+                # (up to ~5 sigma): a first window of 3-5 sigma.
+                saturated = base.item(*peak_xy[::-1]) >= _CLIPPED_LEVEL
+                half = math.ceil((1.0 if saturated else 1.4) * scale * extent) + _RING_PX
+                half = _clip_int(half, self._half_min_px, self._half_max_px)
+            measured += 1
+            spot = self._refine(signal, colour, (u, v, half, lo_frac), blobs)
+            if spot is not None and first:
+                return spot
+            if spot is not None and (best is None or spot.confidence > best.confidence):
+                best = spot
+        return best
+
+    def _seed(
+        self,
+        base: np.ndarray,
+        tophat: np.ndarray,
+        peak: float,
+        peak_xy: tuple[int, int],
+        scale: float,
+        *,
+        screen: bool = True,
+    ) -> tuple[float, float, int] | None:
+        """Zero the structure at a top-hat peak; return its core's centre and size, or None.
+
+        The core is the structure down to half its peak: its centre and size seed the
+        measurement window (the first maximum of a saturated plateau is on its edge).  The
+        structure is zeroed around its core down to the candidate level, so that its fringe
+        does not come back as candidates, but not further: a spot next to a highlight, merged
+        with it at that low level, keeps its own candidate.  None when it cannot be a spot:
+        too big or, if ``screen``, too faint against a ring around it or too elongated.
+        """
+        height, width = tophat.shape
+        reach = int(self._half_max_px / scale) + 1
+        x, y = peak_xy
+        x0, x1 = max(x - reach, 0), min(x + reach + 1, width)
+        y0, y1 = max(y - reach, 0), min(y + reach + 1, height)
+        sub = tophat[y0:y1, x0:x1]
+        low = min(_REGION_FRAC * _CANDIDATE_FRAC * self.min_contrast, 0.5 * peak)
+        core = np.zeros((y1 - y0 + 2, x1 - x0 + 2), np.uint8)
+        core_area, _, _, (kx, ky, kw, kh) = cv2.floodFill(
+            sub, core, (x - x0, y - y0), 0, 0.5 * peak, 255, _MASK_FLAGS
+        )
+        region = core[1 + ky : 1 + ky + kh, 1 + kx : 1 + kx + kw]
+        extent = max(kw, kh)
+        margin = extent + 2
+        ex0, ey0 = max(kx - margin, 0), max(ky - margin, 0)
+        near = sub[ey0 : ky + kh + margin, ex0 : kx + kw + margin]
+        fringe = np.zeros((near.shape[0] + 2, near.shape[1] + 2), np.uint8)
+        start = (x - x0 - ex0, y - y0 - ey0)
+        cv2.floodFill(near, fringe, start, 0, peak - low, 255, _FILL_FLAGS)
+        if extent * scale > _MAX_EXTENT_HALVES * self._half_max_px:
+            return None
+        if _compact(region, core_area):
+            tx, ty = 0.5 * (kw - 1), 0.5 * (kh - 1)
+        else:
+            # A spot touched by a highlight: the centre of the core's thickest part.
+            region, (tx, ty), extent = _thick_part(region, centroid=False)
+        cx, cy = x0 + kx + tx, y0 + ky + ty
+        if not screen:
+            return cx, cy, extent
+        gap = (extent + 1) // 2 + _PRECHECK_GAP_PX
+        contrast = float(base[y, x]) - _ring_median(base, round(cx), round(cy), gap)
+        if contrast < _PRECHECK_FRAC * self.min_contrast:
+            return None
+        if _region_elongation(cv2.moments(region, True)) > (
+            _PRESCREEN_ELONGATION_FACTOR * self.max_elongation
+        ):
+            return None
+        return cx, cy, extent
+
+    # ------------------------------------------------------------------ measurement
+
+    def _refine(
+        self,
+        signal: np.ndarray,
+        colour: np.ndarray | None,
+        window: tuple[int, int, int, float],
+        blobs: list[tuple[int, int, np.ndarray]],
+    ) -> Spot | None:
+        """Measure in ``window = (u, v, half, lo_frac)``; again in a window centred on and
+        sized to the spot (and with its weight band) if that differs.
+
+        Every blob measured is appended to ``blobs``.
+        """
+        u, v, half, lo_frac = window
+        spot, half = self._measure_growing(signal, colour, window, blobs)
+        if spot is None:
+            return None
+        u2, v2 = round(spot.u), round(spot.v)
+        half2 = self._window_half(spot.sigma_major_px, spot.amplitude)
+        lo_frac2 = _lo_frac(spot.size_px)
+        centred = max(abs(u2 - u), abs(v2 - v)) <= _RECENTRE_TOLERANCE_PX
+        same = (
+            abs(half2 - half) <= _RESIZE_TOLERANCE_PX and abs(lo_frac2 - lo_frac) <= _LO_TOLERANCE
+        )
+        if not (centred and same):
+            spot = self._measure_growing(signal, colour, (u2, v2, half2, lo_frac2), blobs)[0]
+        # Judged on the final window only: an off-centre first window skews a faint spot.
+        if spot is None or spot.asymmetry > _MAX_SKEWNESS:
+            return None  # lopsided: the spot merges with a highlight
+        return spot
+
+    def _measure_growing(
+        self,
+        signal: np.ndarray,
+        colour: np.ndarray | None,
+        window: tuple[int, int, int, float],
+        blobs: list[tuple[int, int, np.ndarray]],
+    ) -> tuple[Spot | None, int]:
+        """Measure; if the blob reaches the window border, retry once in a larger window.
+
+        Returns the spot (or None) and the window half size finally used.
+        """
+        u, v, half, lo_frac = window
+        spot, touched = self._measure(signal, colour, window, blobs)
+        if touched and half < self._half_max_px and _compact(blobs[-1][2]):
+            half = min(2 * half, self._half_max_px)
+            spot, _ = self._measure(signal, colour, (u, v, half, lo_frac), blobs)
+        return spot, half
+
+    def _measure(
+        self,
+        signal: np.ndarray,
+        colour: np.ndarray | None,
+        window: tuple[int, int, int, float],
+        blobs: list[tuple[int, int, np.ndarray]],
+    ) -> tuple[Spot | None, bool]:
+        """Measure the spot in ``window = (u, v, half, lo_frac)`` (centre pixel, half size,
+        lower weight level / peak); return (spot or None, whether its blob touched the border).
+
+        Written flat, with few array operations: it runs a few times per frame and its cost
+        is dominated by per-call overhead on these small windows.
+        """
+        u, v, half, lo_frac = window
+        height, width = signal.shape
+        x0, x1 = max(u - half, 0), min(u + half + 1, width)
+        y0, y1 = max(v - half, 0), min(v + half + 1, height)
+        if x1 - x0 < 2 * _RING_PX + 3 or y1 - y0 < 2 * _RING_PX + 3:
+            return None, False
+        s = signal[y0:y1, x0:x1].astype(np.float32, order="C")
+        rows, cols = s.shape
+        geometry = _geometry(rows, cols)
+        noise = _subtract_background(s, geometry)
+        if noise is None:
+            return None, False
+        peak, px, py = _core_peak(s, u - x0, v - y0)
+        if peak < self.min_contrast or peak < _MIN_SNR * noise:
+            return None, False
+        check_colour = colour is not None and self.min_channel_excess > 0.0
+        if check_colour:
+            block = colour[y0:y1, x0:x1]
+            others = self._other_backgrounds(block, geometry)
+            if self._white_peak(block, others, (px, py), peak):
+                return None, False  # cheap early exit for most white highlights
+        lo = max(lo_frac * peak, _LO_NOISE_SIGMAS * noise)
+        hi = _HI_FRAC * peak
+        blob, area, box = _low_blob(s, (px, py), peak, lo)
+        weighted = None if _touches(box, s.shape) else _clipped(s, blob, box, lo, hi)
+        asymmetry = math.inf if weighted is None else _skewness(weighted[3])
+        if asymmetry > _SYMMETRIZE_ABOVE:
+            # Something touches the spot on one side (or runs off the window): keep the
+            # point-symmetric part of the blob only.
+            blob, area, box = _symmetrized(s, blob, (px, py), peak)
+            if area == 0:
+                return None, False
+            weighted = None if _touches(box, s.shape) else _clipped(s, blob, box, lo, hi)
+            asymmetry = math.inf if weighted is None else _skewness(weighted[3])
+        bx, by, bw, bh = box
+        blobs.append((x0 + bx, y0 + by, blob[by : by + bh, bx : bx + bw]))
+        if weighted is None:
+            return None, True  # not isolated, or the window is too small
+        weights, s_blob, m = weighted[0], weighted[1], weighted[3]
+        mass = m["m00"]
+        if mass <= 0.0:
+            return None, False
+        sigma2 = _band_sigma2(weights, mass, lo, hi)
+        shape = _shape((m["mu20"] / mass, m["mu11"] / mass, m["mu02"] / mass), sigma2)
+        if shape is None:
+            return None, False
+        cov, elongation = shape
+        size = math.sqrt(sigma2)
+        if not self.min_size_px <= size <= self.max_size_px or elongation > self.max_elongation:
+            return None, False
+        if _spread_ratio(m, lo, hi) > _gaussian_spread_ratio(lo / peak, hi / peak) + _SPREAD_MARGIN:
+            return None, False
+        purity = 1.0
+        if check_colour:
+            excess = _channel_excess(block, others, (bx, by, bw, bh), weights, s_blob)
+            if excess < self.min_channel_excess:
+                return None, False
+            purity = min(1.0, excess / (2.0 * self.min_channel_excess))
+        spot = Spot(
+            u=x0 + bx + m["m10"] / mass,
+            v=y0 + by + m["m01"] / mass,
+            size_px=size,
+            confidence=self._confidence(peak, noise, elongation) * purity,
+            peak=peak,
+            amplitude=_band_amplitude(mass, sigma2, lo, hi),
+            area_px=float(area),
+            cov_px2=cov,
+            elongation=elongation,
+            asymmetry=asymmetry,
+            noise=noise,
+        )
+        return spot, False
+
+    def _confidence(self, peak: float, noise: float, elongation: float) -> float:
+        """Product of contrast, SNR and roundness scores, each 1 for an ideal spot."""
+        contrast = 1.0 - math.exp(-peak / self.min_contrast)
+        snr = 1.0 - math.exp(-peak / (4.0 * _MIN_SNR * max(noise, 0.5)))
+        roundness = 1.0
+        if self.max_elongation > 1.0:
+            roundness = 1.0 - ((elongation - 1.0) / (self.max_elongation - 1.0)) ** 2
+        return min(max(contrast * snr * max(roundness, 0.05), 0.0), 1.0)
+
+    def _white_peak(
+        self,
+        block: np.ndarray,
+        others: tuple[tuple[int, float], tuple[int, float]],
+        peak_xy: tuple[int, int],
+        peak: float,
+    ) -> bool:
+        """Whether the peak pixel alone is clearly not pure enough for a spot.
+
+        Only judged when measurable: in a very strong spot the other channels may clip too.
+        """
+        px, py = peak_xy
+        rest = -math.inf
+        for channel, level in others:
+            value = block.item(py, px, channel)
+            if value >= _EARLY_CLIP_LEVEL:
+                return False
+            rest = max(rest, value - level)
+        return peak - rest < _PEAK_EXCESS_FRAC * self.min_channel_excess * peak
+
+    def _other_backgrounds(
+        self, block: np.ndarray, geometry: _Geometry
+    ) -> tuple[tuple[int, float], tuple[int, float]]:
+        """The two non-spot channels of a colour window and their mean over its border."""
+        chan = 1 if self.channel is None else self.channel
+        first, second = (c for c in range(3) if c != chan)
+        means = cv2.mean(block, mask=geometry.ring_mask)
+        return (first, means[first]), (second, means[second])
+
+
+# ---------------------------------------------------------------------- helpers
+
+
+def _channel_excess(
+    block: np.ndarray,
+    others: tuple[tuple[int, float], tuple[int, float]],
+    box: tuple[int, int, int, int],
+    weights: np.ndarray,
+    s_blob: np.ndarray,
+) -> float:
+    """Weighted fraction of the spot signal by which its channel beats the other two.
+
+    ``block`` is the colour window, ``others`` the other channels and their backgrounds,
+    ``box`` the blob's box in the window.  The weights are the centroid weights, so the
+    saturated core counts as much as the unsaturated flanks, except where another channel
+    is clipped: colour is not measurable there (a strong spot's core, a highlight's core).
+    """
+    (first, level_1), (second, level_2) = others
+    x, y, width, height = box
+    crop = block[y : y + height, x : x + width]
+    raw_1, raw_2 = crop[:, :, first], crop[:, :, second]
+    rest = np.maximum(raw_1 - np.float32(level_1), raw_2 - np.float32(level_2))
+    usable = weights * (np.maximum(raw_1, raw_2) < _CLIPPED_LEVEL)
+    total = float(np.vdot(usable, s_blob))
+    if total <= 0.0:
+        return 0.0
+    return 1.0 - float(np.vdot(usable, rest)) / total
+
+
+def _row_major(image: np.ndarray) -> bool:
+    """Whether pixels are stored row by row with packed channels (any row stride >= 0)."""
+    item = image.itemsize * (image.shape[2] if image.ndim == 3 else 1)
+    if image.ndim == 3 and image.strides[2] != image.itemsize:
+        return False
+    return image.strides[1] == item and image.strides[0] >= item * image.shape[1]
+
+
+def _not_int(value: object) -> bool:
+    return isinstance(value, bool) or not isinstance(value, int | np.integer)
+
+
+def _check_real(
+    name: str, value: object, *, low: float = -math.inf, high: float = math.inf
+) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    if not math.isfinite(value) or not low <= value <= high:
+        raise ValueError(f"{name} must be finite and in [{low}, {high}], got {value!r}")
+
+
+def _check_int(name: str, value: object, *, low: int) -> None:
+    if _not_int(value) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def _clip_int(value: float, low: int, high: int) -> int:
+    return int(min(max(value, low), high))
+
+
+def _odd(n: int) -> int:
+    return n if n % 2 else n + 1
+
+
+def _covers(blob: tuple[int, int, np.ndarray], u: int, v: int, margin_px: int = 2) -> bool:
+    """Whether a measured blob ``(x0, y0, mask)`` has a pixel within ``margin_px`` of (u, v)."""
+    x0, y0, mask = blob
+    rows, cols = mask.shape
+    x, y = u - x0, v - y0
+    if not (-margin_px <= x < cols + margin_px and -margin_px <= y < rows + margin_px):
+        return False
+    x_lo, y_lo = max(x - margin_px, 0), max(y - margin_px, 0)
+    return bool(mask[y_lo : y + margin_px + 1, x_lo : x + margin_px + 1].any())
+
+
+def _compact(mask: np.ndarray, area: int | None = None) -> bool:
+    """Whether a blob mask (over its bounding box) could be a spot, possibly cut by a window.
+
+    A spot's blob is an ellipse (fills ~80 % of its box, axis ratio <= 2 or so, more when the
+    window cuts it); a streak is long and thin, or diagonal and sparse in its box.
+    """
+    rows, cols = mask.shape
+    if max(rows, cols) > 2 * min(rows, cols) + 2:
+        return False
+    count = np.count_nonzero(mask) if area is None else area
+    return count >= _COMPACT_FILL * rows * cols
+
+
+def _thick_part(
+    mask: np.ndarray, *, centroid: bool = True
+) -> tuple[np.ndarray, tuple[float, float], int]:
+    """The thickest part of a binary region: its mask, its centre and its extent (px).
+
+    Pixels at least `_THICK_FRAC` as deep inside the region as the deepest one: the disc of
+    a spot, without a thin highlight attached to it.  The centre is that part's centroid, or
+    (``centroid=False``, cheaper) the deepest pixel.
+    """
+    padded = cv2.copyMakeBorder(mask, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    depth = cv2.distanceTransform(padded, cv2.DIST_L2, 3)[1:-1, 1:-1]
+    _, deepest, _, (dx, dy) = cv2.minMaxLoc(depth)
+    thick = (depth >= _THICK_FRAC * deepest).astype(np.uint8)
+    centre = (float(dx), float(dy))
+    if centroid:
+        m = cv2.moments(thick, True)
+        centre = (m["m10"] / m["m00"], m["m01"] / m["m00"])
+    return thick, centre, max(1, round(2.0 * deepest))
+
+
+def _decimate(signal: np.ndarray) -> tuple[np.ndarray, float]:
+    """2x-decimated contiguous copy of the signal, and the full-res coordinate of pixel 0.
+
+    A contiguous 2D image is box-averaged (cheap in OpenCV, halves the noise); a colour
+    channel view is subsampled, which gathers the channel for a quarter of the cost of
+    extracting it from the whole frame.
+    """
+    height, width = signal.shape
+    size = (width // _DECIMATION, height // _DECIMATION)
+    if signal.flags.c_contiguous and min(size) > 0:
+        return cv2.resize(signal, size, interpolation=cv2.INTER_AREA), 0.5
+    return np.ascontiguousarray(signal[::_DECIMATION, ::_DECIMATION]), 0.0
+
+
+def _region_elongation(moments: dict[str, float]) -> float:
+    """Axis ratio of a binary region from its moments (1 when too small to tell)."""
+    area = moments["m00"]
+    if area < 6:
+        return 1.0
+    mu20, mu02, mu11 = moments["mu20"], moments["mu02"], moments["mu11"]
+    # + area / 12: a pixel's own extent, so that thin lines get a finite ratio.
+    half_trace = 0.5 * (mu20 + mu02) + area / 12.0
+    disc = math.sqrt(0.25 * (mu20 - mu02) ** 2 + mu11 * mu11)
+    return math.sqrt((half_trace + disc) / max(half_trace - disc, 1e-9))
+
+
+def _ring_median(image: np.ndarray, cx: int, cy: int, gap: int) -> float:
+    """Median of 8 points (corners, mid-sides) of the square ring ``gap`` away from (cx, cy)."""
+    height, width = image.shape
+    xa, xb = max(cx - gap, 0), min(cx + gap, width - 1)
+    ya, yb = max(cy - gap, 0), min(cy + gap, height - 1)
+    item = image.item
+    values = sorted(
+        (
+            item(ya, xa),
+            item(ya, cx),
+            item(ya, xb),
+            item(cy, xa),
+            item(cy, xb),
+            item(yb, xa),
+            item(yb, cx),
+            item(yb, xb),
+        )
+    )
+    return 0.5 * (values[3] + values[4])
+
+
+@lru_cache(maxsize=512)
+def _geometry(rows: int, cols: int) -> _Geometry:
+    r = _RING_PX
+    index = np.arange(rows * cols).reshape(rows, cols)
+    strips_tb = np.stack((index[:r, r:-r].ravel(), index[-r:, r:-r].ravel()))
+    strips_lr = np.stack((index[r:-r, :r].ravel(), index[r:-r, -r:].ravel()))
+    strips = np.concatenate((strips_tb, strips_lr)) if rows == cols else None
+    ring_mask = np.ones((rows, cols), np.uint8)
+    ring_mask[r:-r, r:-r] = 0
+    ring = np.flatnonzero(ring_mask)
+    dx = np.arange(cols, dtype=np.float32) - 0.5 * (cols - 1)
+    dy = np.arange(rows, dtype=np.float32) - 0.5 * (rows - 1)
+    ring_x, ring_y = dx[ring % cols], dy[ring // cols]
+    design = np.stack((np.ones_like(ring_x), ring_x, ring_y))
+    for table in (dx, dy, strips_tb, strips_lr, ring, design, ring_mask):
+        table.flags.writeable = False
+    return _Geometry(
+        dx=dx,
+        dy=dy,
+        strips=strips,
+        strips_tb=strips_tb,
+        strips_lr=strips_lr,
+        ring=ring,
+        ring_design=design,
+        ring_mask=ring_mask,
+        half_x=0.5 * (cols - r),
+        half_y=0.5 * (rows - r),
+    )
+
+
+def _median_rows(a: np.ndarray) -> list[float]:
+    mid = a.shape[1] // 2
+    return np.partition(a, mid, axis=1)[:, mid].tolist()
+
+
+def _subtract_background(s: np.ndarray, geometry: _Geometry) -> float | None:
+    """Subtract the border plane from the window ``s`` in place; return the noise sigma.
+
+    None (and ``s`` unchanged) when too much of the border is black: the window overlaps the
+    region outside the aperture, where no plane describes the background.
+
+    The plane goes through the medians of the four border strips (at their centres), so a
+    vessel or a highlight crossing part of the border does not tilt it.  When a strip is
+    mostly covered (a streak along it, a black region) the four medians disagree; then the
+    planes through each three of them are tried, and the best is kept if clearly better.
+    The noise is the robust spread of the border residual.
+    """
+    flat = s.ravel()
+    if geometry.strips is not None:
+        top, bottom, left, right = _median_rows(flat[geometry.strips])
+    else:
+        top, bottom = _median_rows(flat[geometry.strips_tb])
+        left, right = _median_rows(flat[geometry.strips_lr])
+    ring = flat[geometry.ring]
+    if float(ring.min()) <= _BLACK_LEVEL:
+        # A corner grazing the aperture edge is harmless (medians); more is not.
+        if np.count_nonzero(ring <= _BLACK_LEVEL) > _MAX_BLACK_FRAC * ring.size:
+            return None
+    inconsistency = 0.5 * abs(top + bottom - left - right)
+    if inconsistency > _INCONSISTENT_MIN:
+        level, slope_x, slope_y, spread = _robust_plane(
+            ring, geometry, (top, bottom, left, right), inconsistency
+        )
+    else:
+        level = 0.25 * (top + bottom + left + right)
+        slope_x = (right - left) / (2.0 * geometry.half_x)
+        slope_y = (bottom - top) / (2.0 * geometry.half_y)
+        residual = np.abs(ring - np.dot((level, slope_x, slope_y), geometry.ring_design))
+        mid = residual.size // 2
+        spread = float(np.partition(residual, mid)[mid])
+    s -= np.add.outer(slope_y * geometry.dy + level, slope_x * geometry.dx)
+    return _MAD_TO_SIGMA * spread
+
+
+def _robust_plane(
+    ring: np.ndarray,
+    geometry: _Geometry,
+    medians: tuple[float, float, float, float],
+    inconsistency: float,
+) -> tuple[float, float, float, float]:
+    """Best of the four-strip and three-strip planes: (level, slope_x, slope_y, spread).
+
+    A three-strip plane is taken only if the strips disagree beyond the noise and it fits
+    the border clearly better.
+    """
+    planes = _candidate_planes(*medians, geometry.half_x, geometry.half_y)
+    residual = np.abs(ring[None, :] - planes @ geometry.ring_design)
+    mid = residual.shape[1] // 2
+    spread = np.partition(residual, mid, axis=1)[:, mid]
+    pick = 0
+    if inconsistency > _INCONSISTENT_SIGMAS * _MAD_TO_SIGMA * spread[0]:
+        best = int(np.argmin(spread[1:])) + 1
+        if spread[best] < _THREE_SIDE_GAIN * spread[0]:
+            pick = best
+    level, slope_x, slope_y = planes[pick].tolist()
+    return level, slope_x, slope_y, float(spread[pick])
+
+
+def _candidate_planes(
+    top: float, bottom: float, left: float, right: float, half_x: float, half_y: float
+) -> np.ndarray:
+    """Planes (level at centre, slope_x, slope_y) through all four strip medians, then each 3.
+
+    Strip medians sit at the strip centres: top/bottom at (0, -/+half_y), left/right at
+    (-/+half_x, 0) from the window centre.
+    """
+    slope_x, slope_y = (right - left) / (2 * half_x), (bottom - top) / (2 * half_y)
+    mid_x, mid_y = 0.5 * (left + right), 0.5 * (top + bottom)
+    return np.array(
+        [
+            [0.5 * (mid_x + mid_y), slope_x, slope_y],
+            [mid_x, slope_x, (bottom - mid_x) / half_y],  # without top
+            [mid_x, slope_x, (mid_x - top) / half_y],  # without bottom
+            [mid_y, (right - mid_y) / half_x, slope_y],  # without left
+            [mid_y, (mid_y - left) / half_x, slope_y],  # without right
+        ],
+        dtype=np.float32,
+    )
+
+
+def _low_blob(
+    s: np.ndarray, peak_xy: tuple[int, int], peak: float, lo: float
+) -> tuple[np.ndarray, int, tuple[int, int, int, int]]:
+    """The 4-connected region above ``lo`` around the peak: mask, pixel count, box."""
+    rows, cols = s.shape
+    mask = np.zeros((rows + 2, cols + 2), np.uint8)
+    area, _, _, box = cv2.floodFill(s, mask, peak_xy, 0, peak - lo, 1e9, _MASK_FLAGS)
+    return mask[1:-1, 1:-1], area, box
+
+
+def _touches(box: tuple[int, int, int, int], shape: tuple[int, int]) -> bool:
+    """Whether a box reaches the border strips of a window of this shape."""
+    x, y, width, height = box
+    rows, cols = shape
+    r = _RING_PX
+    return x < r or y < r or x + width > cols - r or y + height > rows - r
+
+
+def _clipped(
+    s: np.ndarray, blob: np.ndarray, box: tuple[int, int, int, int], lo: float, hi: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
+    """Clipped weights over the blob's box: (weights, signal, mask, moments) of the box."""
+    x, y, width, height = box
+    inside = blob[y : y + height, x : x + width]
+    s_blob = s[y : y + height, x : x + width]
+    weights = np.clip(s_blob, lo, hi)
+    weights -= lo
+    weights *= inside
+    return weights, s_blob, inside, cv2.moments(weights)
+
+
+def _symmetrized(
+    s: np.ndarray, blob: np.ndarray, peak_xy: tuple[int, int], peak: float
+) -> tuple[np.ndarray, int, tuple[int, int, int, int]]:
+    """The blob made point-symmetric about the centre of the half-peak region.
+
+    A highlight or a ridge touching the spot on one side, or a vessel cutting into a flank,
+    would bias the centroid; its mirror image is background, so it drops out.  The centre is
+    rounded to the nearest half pixel, which moves the mask edge, where the weights are
+    small: it is only used when the blob is clearly lopsided.
+    """
+    rows, cols = s.shape
+    half_mask = np.zeros((rows + 2, cols + 2), np.uint8)
+    half_area, _, _, (hx, hy, hw, hh) = cv2.floodFill(
+        s, half_mask, peak_xy, 0, 0.5 * peak, 1e9, _MASK_FLAGS
+    )
+    core = half_mask[1 + hy : 1 + hy + hh, 1 + hx : 1 + hx + hw]
+    if _compact(core, half_area):
+        m = cv2.moments(core, True)
+        tx, ty = m["m10"] / m["m00"], m["m01"] / m["m00"]
+    else:  # a highlight attached to the spot: centre on the spot's disc
+        _, (tx, ty), _ = _thick_part(core)
+    # Twice the centre, rounded: pixel i mirrors to (twice - i).
+    twice_x, twice_y = round(2.0 * (hx + tx)), round(2.0 * (hy + ty))
+    bx, by, bw, bh = cv2.boundingRect(blob)
+    r0, r1 = max(by, twice_y - (by + bh - 1)), min(by + bh - 1, twice_y - by)
+    c0, c1 = max(bx, twice_x - (bx + bw - 1)), min(bx + bw - 1, twice_x - bx)
+    symmetric = np.zeros_like(blob)
+    if r0 <= r1 and c0 <= c1:
+        part = blob[r0 : r1 + 1, c0 : c1 + 1]
+        symmetric[r0 : r1 + 1, c0 : c1 + 1] = part & part[::-1, ::-1]
+    return symmetric, cv2.countNonZero(symmetric), cv2.boundingRect(symmetric)
+
+
+def _core_peak(s: np.ndarray, cx: int, cy: int) -> tuple[float, int, int]:
+    """Maximum of the signal within `_CORE_HALF_PX` of (cx, cy): value and location."""
+    rows, cols = s.shape
+    x0, y0 = max(cx - _CORE_HALF_PX, 0), max(cy - _CORE_HALF_PX, 0)
+    core = s[y0 : min(cy + _CORE_HALF_PX + 1, rows), x0 : min(cx + _CORE_HALF_PX + 1, cols)]
+    if core.size == 0:
+        return 0.0, cx, cy
+    _, peak, _, (px, py) = cv2.minMaxLoc(core)
+    return float(peak), x0 + px, y0 + py
+
+
+def _lo_frac(sigma_px: float) -> float:
+    """Lower weight level (fraction of the peak) for a spot of this equivalent sigma."""
+    small, large = _SMALL_SIGMA_PX
+    t = min(max((sigma_px - small) / (large - small), 0.0), 1.0)
+    return _LO_FRAC_SMALL + t * (_LO_FRAC - _LO_FRAC_SMALL)
+
+
+def _spread_ratio(moments: dict[str, float], lo: float, hi: float) -> float:
+    """How much more spread the weights are than the most compact shape of the same mass.
+
+    ``2 pi (hi - lo) sqrt(det cov) / mass`` is >= 1/2 for any weights bounded by ``hi - lo``,
+    with equality for a uniform ellipse.  A Gaussian spot, saturated or not, stays close
+    (0.5-0.6); an irregular blob (two highlights touching, a ridge) is more spread.
+    """
+    mass = moments["m00"]
+    det = moments["mu20"] * moments["mu02"] - moments["mu11"] ** 2
+    return 2.0 * math.pi * (hi - lo) * math.sqrt(max(det, 0.0)) / (mass * mass)
+
+
+def _skewness(moments: dict[str, float]) -> float:
+    """Rotation-invariant norm of the weights' third central moments, over variance^1.5.
+
+    Zero for any point-symmetric blob (a spot, elliptical and saturated or not); a blob that
+    is the union of a spot and part of something else is lopsided.
+    """
+    mass = moments["m00"]
+    if mass <= 0.0:
+        return math.inf
+    variance = 0.5 * (moments["mu20"] + moments["mu02"]) / mass
+    if variance <= 0.0:
+        return math.inf
+    mu30, mu21, mu12, mu03 = (moments[k] for k in ("mu30", "mu21", "mu12", "mu03"))
+    third = math.sqrt(mu30 * mu30 + 3.0 * mu21 * mu21 + 3.0 * mu12 * mu12 + mu03 * mu03) / mass
+    return third / variance**1.5
+
+
+def _gaussian_spread_ratio(lo_frac: float, hi_frac: float) -> float:
+    """`_spread_ratio` of an unsaturated Gaussian spot with this band (fractions of its peak).
+
+    Closed form of ``(hi - lo) * I2 / M^2`` with, per unit ``2 pi sigma^2``, the weight
+    ``M = int w dA`` and second moment ``I2 = int w r^2 / 2 dA`` of the clipped Gaussian.
+    """
+    lo, hi = lo_frac, hi_frac
+    ln_lo, ln_hi = math.log(lo), math.log(hi)
+    mass = (hi - lo) - lo * (ln_hi - ln_lo) - (hi - lo) * ln_hi
+    second = (hi - hi * ln_hi - lo + lo * ln_lo) + 0.5 * lo * (ln_hi**2 - ln_lo**2)
+    second += 0.5 * (hi - lo) * ln_hi**2
+    return (hi - lo) * second / (mass * mass)
+
+
+def _band_sigma2(weights: np.ndarray, mass: float, lo: float, hi: float) -> float:
+    """Equivalent Gaussian sigma^2 from the clipped weights ``clip(S, lo, hi) - lo``.
+
+    A Gaussian of sigma^2 = sqrt(det C) has ``area(t) = 2 pi sigma^2 ln(A / t)`` above level
+    t, so the weight of a band ``[a, b]`` is ``2 pi sigma^2 ((b-a) ln A - F(b) + F(a))`` with
+    ``F(t) = t ln t - t``.  The difference between the lower and upper half of ``[lo, hi]``
+    cancels the unknown amplitude A (saturated spots), leaving sigma^2.
+    """
+    half_band = 0.5 * (hi - lo)
+    # sum(max(w - half_band, 0)) = sum(max(w, half_band)) - half_band * n
+    upper = float(np.maximum(weights, half_band).sum()) - half_band * weights.size
+    mid = lo + half_band
+    band = 2.0 * math.pi * (_f(hi) - 2.0 * _f(mid) + _f(lo))
+    return (mass - 2.0 * upper) / band
+
+
+def _band_amplitude(mass: float, sigma2: float, lo: float, hi: float) -> float:
+    """Gaussian amplitude from the weight of the band ``[lo, hi]`` (see `_band_sigma2`)."""
+    ln_amplitude = (mass / (2.0 * math.pi * sigma2) + _f(hi) - _f(lo)) / (hi - lo)
+    return math.exp(min(ln_amplitude, 30.0))
+
+
+def _f(t: float) -> float:
+    return t * math.log(t) - t
+
+
+def _shape(
+    cov_w: tuple[float, float, float], sigma2: float
+) -> tuple[tuple[float, float, float], float] | None:
+    """Equivalent Gaussian covariance (weights' moments rescaled to sigma^2) and elongation.
+
+    The clipped weights are a function of the Mahalanobis distance, so their second moments
+    are proportional to the spot covariance: same orientation and axis ratio.
+    """
+    cxx, cxy, cyy = cov_w
+    det = cxx * cyy - cxy * cxy
+    if sigma2 <= 0.0 or det <= 0.0:
+        return None
+    half_trace = 0.5 * (cxx + cyy)
+    disc = math.sqrt(max(half_trace * half_trace - det, 0.0))
+    minor = half_trace - disc
+    if minor <= 0.0:
+        return None
+    scale = sigma2 / math.sqrt(det)
+    return (cxx * scale, cxy * scale, cyy * scale), math.sqrt((half_trace + disc) / minor)
