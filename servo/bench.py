@@ -94,6 +94,9 @@ def bench_detection(bench: SimulatedBench, rng: np.random.Generator, n_frames: i
                             n=len(frames))
     u0, v0 = truth[0]
     roi = _time_per_call_s(lambda: det.detect_roi(frames[0], u0, v0), n=500)
+    tracker = SpotDetector()
+    tracker.detect(frames[0])  # start a track: the loop's path (ROI around the last spot)
+    tracking = _time_per_call_s(lambda: tracker.detect(frames[0]), n=500)
     gray = [img[:, :, 1].copy() for img in frames]
     j = iter(range(10**9))
     full_gray = _time_per_call_s(lambda: det.detect_full(gray[next(j) % len(gray)]),
@@ -103,6 +106,7 @@ def bench_detection(bench: SimulatedBench, rng: np.random.Generator, n_frames: i
         "full_frame_bgr_ms": round(full * 1e3, 4),
         "full_frame_gray_ms": round(full_gray * 1e3, 4),
         "roi_ms": round(roi * 1e3, 4),
+        "tracking_roi_ms": round(tracking * 1e3, 4),
         "accuracy_frames": int(len(errs_a)),
         "accuracy_median_px": round(float(np.median(errs_a)), 4),
         "accuracy_p99_px": round(float(np.percentile(errs_a, 99)), 4),
@@ -158,12 +162,14 @@ def bench_loop(bench: SimulatedBench, cal, n_steps: int) -> dict:
 def run_benchmarks(*, quick: bool = False) -> dict:
     rng = np.random.default_rng(2022)
     bench = SimulatedBench(render=RenderConfig(specular=True))
+    plain = SimulatedBench(bench.rig, render=RenderConfig(specular=False))
     cal = bench.calibrate()
     out = {
         "machine": {"python": platform.python_version(), "processor": platform.machine(),
                     "cpus": __import__("os").cpu_count()},
         "control": bench_control(bench, cal, 2000 if quick else 20000),
-        "detection": bench_detection(bench, rng, 100 if quick else 1000),
+        "detection": bench_detection(plain, rng, 100 if quick else 1000),
+        "detection_with_highlights": bench_detection(bench, rng, 100 if quick else 1000),
         "render": bench_render(bench, rng),
         "loop": bench_loop(bench, cal, 600 if quick else 4000),
         "calibration_rms_px": {c: round(cc.residual_rms_px, 4) for c, cc in

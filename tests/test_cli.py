@@ -44,3 +44,13 @@ def test_bench_prints_json():
     assert b["control"]["stereo_epipolar_us"] > 0
     assert b["detection"]["false_spots_on_50_empty_frames"] == 0
     assert b["loop"]["stereo_loop_iterations_per_s"] > 0
+
+
+def test_console_bench_prints_json():
+    r = _run(["app.bench", "--seconds", "1.5"], timeout=300)
+    assert r.returncode == 0, r.stderr
+    b = json.loads(r.stdout)
+    assert b["telemetry_hz"] >= 30
+    assert min(b["mjpeg_fps"].values()) >= 25
+    assert b["click_to_first_motion_ms"]["n"] == 6
+    assert b["cpu_cores_used_streaming"] > 0
