@@ -180,7 +180,16 @@ class MonoGeodesicLaw:
         return _remove_along(omega, z)
 
 
-class StereoEpipolarLaw:
+class _StereoLaw:
+    """Shared constructor of the stereo laws: two fundamental matrices and a gain."""
+
+    def __init__(self, F_left: np.ndarray, F_right: np.ndarray, gain: float) -> None:
+        self.F_left = _matrix3(F_left, "F_left")
+        self.F_right = _matrix3(F_right, "F_right")
+        self.gain = _gain(gain)
+
+
+class StereoEpipolarLaw(_StereoLaw):
     """Stereo ("trifocal") geodesic law, eqs. (31)-(38), from fundamental matrices only.
 
     Parameters
@@ -189,11 +198,6 @@ class StereoEpipolarLaw:
         on unit bearings, ``m_z^T F_c x_c = 0`` (from :mod:`servo.calibration`).
     gain : lambda > 0 in 1/s.
     """
-
-    def __init__(self, F_left: np.ndarray, F_right: np.ndarray, gain: float) -> None:
-        self.F_left = _matrix3(F_left, "F_left")
-        self.F_right = _matrix3(F_right, "F_right")
-        self.gain = _gain(gain)
 
     def omega(
         self,
@@ -250,15 +254,10 @@ class MonoLinearLaw:
         return _remove_along(self._geo.m_R_c @ Omega, z)
 
 
-class StereoLinearLaw:
+class StereoLinearLaw(_StereoLaw):
     """Baseline stereo law of ref. [9]: the same epipolar system as :class:`StereoEpipolarLaw`
     driven by linear errors in normalised coordinates, ``x = (s, 1)``, ``x_dot = (-lambda (s -
     s*), 0)``."""
-
-    def __init__(self, F_left: np.ndarray, F_right: np.ndarray, gain: float) -> None:
-        self.F_left = _matrix3(F_left, "F_left")
-        self.F_right = _matrix3(F_right, "F_right")
-        self.gain = _gain(gain)
 
     def omega(
         self,
