@@ -110,8 +110,6 @@ class Console:
         self._fps = 0.0
         self.overruns = 0
         self._warnings: deque[tuple[float, str]] = deque(maxlen=16)
-        self.on_publish: list[Callable[[Telemetry], None]] = []
-        self._previews: dict[str, Any] = {}
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> Console:
@@ -168,10 +166,8 @@ class Console:
         window_t0, window_n = next_t, 0
         while not self._stop.is_set():
             try:
-                tel = self._step_once()
+                self._step_once()
                 self._drain_commands()
-                for cb in list(self.on_publish):
-                    cb(tel)
             except Exception:  # the loop must survive anything: hold the mirror, report
                 log.exception("servo loop step failed; mirror held")
                 self.bench.driver.hold()
@@ -307,6 +303,7 @@ class Console:
             "enabled": self.loop.enabled,
             "mirror_rad": list(tel.mirror_rad) if tel else None,
             "warnings": self.warnings(),
+            "overruns": self.overruns,
         }
 
     # -- commands (run in the loop thread through submit) --------------------------------------
@@ -532,12 +529,7 @@ class Console:
     def undo(self) -> dict:
         """Drop the last queued goal (the current one if it is the only one)."""
         def run() -> dict:
-            goals = self.loop._goals  # noqa: SLF001 - the runtime owns the loop
-            if goals:
-                goals.pop()
-            elif self.loop.goal is not None:
-                self.loop.clear_goals()
-            else:
+            if not self.loop.drop_last_goal():
                 raise CommandError(409, "nothing to undo")
             return {"pending_goals": self.loop.pending_goals}
         return self.submit(run)

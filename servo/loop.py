@@ -253,6 +253,17 @@ class ServoLoop:
         if self.state != "spot_lost":
             self.state = "idle"
 
+    def drop_last_goal(self) -> bool:
+        """Undo: drop the last queued goal, or the current one when none is queued (then
+        hold the mirror). False when there was nothing to drop."""
+        if self._goals:
+            self._goals.pop()
+            return True
+        if self._goal is not None:
+            self.clear_goals()
+            return True
+        return False
+
     @property
     def pending_goals(self) -> int:
         return len(self._goals) + (self._goal is not None)
