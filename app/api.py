@@ -291,8 +291,8 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                 if tel is not None and tel.t_s != last_t:
                     last_t = tel.t_s
                     msg = tel.to_json()
-                    msg.update(type="telemetry", loop_hz=round(console._loop_hz, 1),
-                               fps=round(console._fps, 1), warnings=console.warnings(),
+                    msg.update(type="telemetry", loop_hz=round(console.loop_hz, 1),
+                               fps=round(console.fps, 1), warnings=console.warnings(),
                                pending_goals=console.loop.pending_goals,
                                law=console.loop.config.law, gain=console.loop.config.gain)
                     await ws.send_text(json.dumps(msg, allow_nan=False, default=_json_default))

@@ -50,6 +50,22 @@ def _running_median(values: np.ndarray, width: int) -> np.ndarray:
                      for i in range(len(values))])
 
 
+class _RateMeter:
+    """Events per second, refreshed every ``window_s`` (loop rate, frame rate)."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self.hz = 0.0
+        self._t0 = time.perf_counter()
+        self._n = 0
+
+    def tick(self, now: float) -> None:
+        self._n += 1
+        if now - self._t0 >= self.window_s:
+            self.hz = self._n / (now - self._t0)
+            self._t0, self._n = now, 0
+
+
 class CommandError(Exception):
     """A command that cannot be carried out; ``status`` is the HTTP status to answer."""
 
@@ -106,8 +122,8 @@ class Console:
         self._frames: dict[str, np.ndarray] = {}
         self._jpeg: dict[str, bytes] = {}
         self.frame_seq = 0
-        self._loop_hz = 0.0
-        self._fps = 0.0
+        self._loop_rate = _RateMeter(0.5)
+        self._frame_rate = _RateMeter(1.0)
         self.overruns = 0
         self._warnings: deque[tuple[float, str]] = deque(maxlen=16)
 
@@ -163,7 +179,6 @@ class Console:
     def _run_loop(self) -> None:
         period = self.options.period_s
         next_t = time.perf_counter()
-        window_t0, window_n = next_t, 0
         while not self._stop.is_set():
             try:
                 self._step_once()
@@ -173,11 +188,8 @@ class Console:
                 self.bench.driver.hold()
                 self.loop.stop()
                 self._warn("internal error in the servo loop: servo stopped, mirror held")
-            window_n += 1
             now = time.perf_counter()
-            if now - window_t0 >= 0.5:
-                self._loop_hz = window_n / (now - window_t0)
-                window_t0, window_n = now, 0
+            self._loop_rate.tick(now)
             next_t += period
             delay = next_t - now
             if delay > 0:
@@ -203,7 +215,6 @@ class Console:
         interval = 1.0 / self.options.camera_fps
         params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.options.jpeg_quality)]
         t_next = time.perf_counter()
-        window_t0, window_n = t_next, 0
         while not self._stop.is_set():
             with self._lock:
                 frames = dict(self._frames)
@@ -216,17 +227,21 @@ class Console:
                 self._jpeg = jpeg
                 self.frame_seq += 1
                 self._frames_cv.notify_all()
-            window_n += 1
-            now = time.perf_counter()
-            if now - window_t0 >= 1.0:
-                self._fps = window_n / (now - window_t0)
-                window_t0, window_n = now, 0
+            self._frame_rate.tick(time.perf_counter())
             t_next += interval
             time.sleep(max(0.0, t_next - time.perf_counter()))
             if time.perf_counter() - t_next > 5 * interval:
                 t_next = time.perf_counter()
 
     # -- access from other threads -------------------------------------------------------------
+    @property
+    def loop_hz(self) -> float:
+        return self._loop_rate.hz
+
+    @property
+    def fps(self) -> float:
+        return self._frame_rate.hz
+
     def submit(self, fn: Callable[[], Any], *, timeout_s: float = 5.0) -> Any:
         """Run ``fn`` in the loop thread between two steps; returns its result or raises."""
         if not self.running:
@@ -296,8 +311,8 @@ class Console:
             "spots": {c: pix(tel.spots.get(c)) if tel else None for c in cams},
             "targets": {c: pix(tel.targets.get(c)) if tel else None for c in cams},
             "error_px": tel.error_px if tel else None,
-            "loop_hz": round(self._loop_hz, 1),
-            "fps": round(self._fps, 1),
+            "loop_hz": round(self.loop_hz, 1),
+            "fps": round(self.fps, 1),
             "t": tel.t_s if tel else 0.0,
             "pending_goals": self.loop.pending_goals,
             "enabled": self.loop.enabled,
