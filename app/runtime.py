@@ -153,7 +153,8 @@ class Console:
                 _, fut = self._commands.get_nowait()
             except Empty:
                 break
-            fut.set_exception(CommandError(503, "console is shutting down"))
+            if fut.set_running_or_notify_cancel():
+                fut.set_exception(CommandError(503, "console is shutting down"))
 
     def __enter__(self) -> Console:
         return self.start()
@@ -180,14 +181,19 @@ class Console:
         period = self.options.period_s
         next_t = time.perf_counter()
         while not self._stop.is_set():
+            # Commands run before the step and are answered after it: a caller that reads
+            # the state once its command returned sees a record made with the command applied.
+            answers = self._run_commands()
             try:
                 self._step_once()
-                self._drain_commands()
             except Exception:  # the loop must survive anything: hold the mirror, report
                 log.exception("servo loop step failed; mirror held")
                 self.bench.driver.hold()
                 self.loop.stop()
                 self._warn("internal error in the servo loop: servo stopped, mirror held")
+            finally:
+                for fut, ok, value in answers:
+                    (fut.set_result if ok else fut.set_exception)(value)
             now = time.perf_counter()
             self._loop_rate.tick(now)
             next_t += period
@@ -198,18 +204,21 @@ class Console:
                 self.overruns += 1
                 next_t = now
 
-    def _drain_commands(self, max_n: int = 16) -> None:
+    def _run_commands(self, max_n: int = 16) -> list[tuple[Future, bool, Any]]:
+        """Run up to ``max_n`` queued commands; returns (future, ok, result or exception)."""
+        out = []
         for _ in range(max_n):
             try:
                 fn, fut = self._commands.get_nowait()
             except Empty:
-                return
+                break
             if not fut.set_running_or_notify_cancel():
                 continue
             try:
-                fut.set_result(fn())
-            except BaseException as exc:  # handed to the caller, never kills the loop
-                fut.set_exception(exc)
+                out.append((fut, True, fn()))
+            except Exception as exc:  # handed to the caller, never kills the loop
+                out.append((fut, False, exc))
+        return out
 
     def _run_frames(self) -> None:
         interval = 1.0 / self.options.camera_fps
