@@ -42,7 +42,8 @@ TRUE_CAL = _true_calibration(RIG)
 
 
 @pytest.mark.parametrize(("mode", "law", "jac"), CASES)
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=12, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1))
 def test_laws_converge_from_random_starts(mode, law, jac, seed):
     """Property: from any visible start to any visible target, the error ends < 0.05 px
