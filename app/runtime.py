@@ -50,6 +50,15 @@ def _running_median(values: np.ndarray, width: int) -> np.ndarray:
                      for i in range(len(values))])
 
 
+def _shows_tissue(image: np.ndarray, uv: np.ndarray) -> bool:
+    """Whether the pixel nearest ``uv`` (clamped to the image) shows lit tissue."""
+    mask = field_of_view_mask(image)
+    h, w = mask.shape
+    u = min(max(int(round(uv[0])), 0), w - 1)
+    v = min(max(int(round(uv[1])), 0), h - 1)
+    return bool(mask[v, u])
+
+
 class _RateMeter:
     """Events per second, refreshed every ``window_s`` (loop rate, frame rate)."""
 
@@ -356,10 +365,7 @@ class Console:
                  *, label: str = "target") -> dict[str, np.ndarray]:
         """Pixels per camera of the mode for a desired spot clicked in ``camera``; raises
         409 when it cannot be placed there."""
-        mask = field_of_view_mask(frames[camera])
-        u, v = int(round(uv[0])), int(round(uv[1]))
-        h, w = mask.shape
-        if not mask[min(max(v, 0), h - 1), min(max(u, 0), w - 1)]:
+        if not _shows_tissue(frames[camera], uv):
             raise CommandError(409, f"{label} is not visible: no tissue seen through the "
                                     f"auxiliary mirror there in the {camera} image")
         pixels = {camera: uv}
@@ -372,9 +378,7 @@ class Console:
                 score = "none" if m is None else f"{m.score:.2f}"
                 raise CommandError(409, f"no stereo match for the {label} in the {other} "
                                         f"image (correlation {score})")
-            omask = field_of_view_mask(frames[other])
-            mu, mv = int(round(m.uv_px[0])), int(round(m.uv_px[1]))
-            if not omask[min(max(mv, 0), h - 1), min(max(mu, 0), w - 1)]:
+            if not _shows_tissue(frames[other], m.uv_px):
                 raise CommandError(409, f"{label} is not visible in the {other} image")
             pixels[other] = m.uv_px
         self._check_reachable(pixels, label)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from collections.abc import Callable, Sequence
@@ -87,7 +88,6 @@ def bench_detection(bench: SimulatedBench, rng: np.random.Generator, n_frames: i
         s = det.detect_full(img)
         errs.append(np.inf if s is None else float(np.hypot(s.u - uv[0], s.v - uv[1])))
     errs_a = np.array(errs)
-    empty = r.render(None)
     false = sum(SpotDetector().detect(r.render(None)) is not None for _ in range(50))
     i = iter(range(10**9))
     full = _time_per_call_s(lambda: det.detect_full(frames[next(i) % len(frames)]),
@@ -101,7 +101,6 @@ def bench_detection(bench: SimulatedBench, rng: np.random.Generator, n_frames: i
     j = iter(range(10**9))
     full_gray = _time_per_call_s(lambda: det.detect_full(gray[next(j) % len(gray)]),
                                  n=len(gray))
-    del empty
     return {
         "full_frame_bgr_ms": round(full * 1e3, 4),
         "full_frame_gray_ms": round(full_gray * 1e3, 4),
@@ -131,25 +130,21 @@ def bench_loop(bench: SimulatedBench, cal, n_steps: int) -> dict:
     far = SimulatedBench(bench.rig, render=None, initial_rad=(-0.05, 0.05)).ideal_spots()
     near = SimulatedBench(bench.rig, render=None, initial_rad=(0.05, -0.05)).ideal_spots()
     loop.start()
-    budget = []
+    control_s = []
     t0 = time.perf_counter()
     for k in range(n_steps):
         if k % 400 == 0:  # keep the spot moving so tracking is exercised
             loop.set_target(far if (k // 400) % 2 == 0 else near)
-        t_a = time.perf_counter()
-        tel = loop.step()
-        t_b = time.perf_counter()
-        # Remove what a hardware loop does not do: render frames and ray trace the bench.
-        budget.append((t_b - t_a, tel.detect_s, tel.control_s))
+        control_s.append(loop.step().control_s)
     wall = time.perf_counter() - t0
-    # detect_s covers grab (render + ray trace) + detection; time detection alone:
+    # A hardware loop neither renders nor ray traces: time detection on its own.
     frames = bench.grab()
     dets = {c: SpotDetector() for c in frames}
     for c, img in frames.items():
         dets[c].detect(img)
     det_pair = _time_per_call_s(lambda: [dets[c].detect(img) for c, img in frames.items()],
                                 n=300)
-    control = float(np.median([b[2] for b in budget]))
+    control = float(np.median(control_s))
     return {
         "stereo_loop_iterations_per_s": round(n_steps / wall, 1),
         "stereo_loop_period_ms": round(wall / n_steps * 1e3, 4),
@@ -166,7 +161,7 @@ def run_benchmarks(*, quick: bool = False) -> dict:
     cal = bench.calibrate()
     out = {
         "machine": {"python": platform.python_version(), "processor": platform.machine(),
-                    "cpus": __import__("os").cpu_count()},
+                    "cpus": os.cpu_count()},
         "control": bench_control(bench, cal, 2000 if quick else 20000),
         "detection": bench_detection(plain, rng, 100 if quick else 1000),
         "detection_with_highlights": bench_detection(bench, rng, 100 if quick else 1000),

@@ -91,32 +91,32 @@ def write_figures(tel: Sequence[Telemetry], bench: SimulatedBench, out: Path) ->
         fig.savefig(p, bbox_inches="tight")
         plt.close(fig)
         written.append(p)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    errors = []
     for c in cams:
         e = np.array([r.errors_px[c] if r.errors_px[c] else (np.nan, np.nan) for r in tel])
-        ax.plot(t, e[:, 0], label=f"{c} x")
-        ax.plot(t, e[:, 1], "--", label=f"{c} y")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("error (px)")
-    ax.set_title("Error versus time")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    written.append(out / "error.png")
-    fig.savefig(written[-1], bbox_inches="tight")
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+        errors += [(e[:, 0], "-", f"{c} x"), (e[:, 1], "--", f"{c} y")]
+    written.append(_time_plot(plt, out / "error.png", t, errors, "error (px)",
+                              "Error versus time"))
     w = np.array([r.omega_rad_s for r in tel])
-    for k, name in enumerate("xyz"):
-        ax.plot(t, w[:, k], label=f"omega_{name}")
+    omegas = [(w[:, k], "-", f"omega_{name}") for k, name in enumerate("xyz")]
+    written.append(_time_plot(plt, out / "velocity.png", t, omegas,
+                              "beam angular velocity (rad/s)", "Mirror velocity"))
+    return written
+
+
+def _time_plot(plt, path: Path, t: np.ndarray, series: list, ylabel: str, title: str) -> Path:
+    """One figure of curves against time; ``series`` holds (values, line style, label)."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    for values, style, label in series:
+        ax.plot(t, values, style, label=label)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("beam angular velocity (rad/s)")
-    ax.set_title("Mirror velocity")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.legend()
     ax.grid(alpha=0.3)
-    written.append(out / "velocity.png")
-    fig.savefig(written[-1], bbox_inches="tight")
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
-    return written
+    return path
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -39,6 +39,12 @@ class Surface:
     frame: _Frame
     half_size_mm: tuple[float, float]
 
+    def _place(self, centre_mm: np.ndarray, normal: np.ndarray, axis_s: np.ndarray,
+               half_size_mm: tuple[float, float]) -> None:
+        self.frame = _Frame(np.asarray(centre_mm, float), np.asarray(normal, float),
+                            np.asarray(axis_s, float))
+        self.half_size_mm = half_size_mm
+
     def intersect(self, origins_mm: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """Ray parameters ``t`` (N,) of the first hit in front of each origin, NaN on a miss.
 
@@ -107,9 +113,7 @@ class PlanarPatch(Surface):
         axis_s: np.ndarray,
         half_size_mm: tuple[float, float] = (12.0, 12.0),
     ) -> None:
-        self.frame = _Frame(np.asarray(centre_mm, float), np.asarray(normal, float),
-                            np.asarray(axis_s, float))
-        self.half_size_mm = half_size_mm
+        self._place(centre_mm, normal, axis_s, half_size_mm)
 
     def intersect(self, origins_mm: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         o = np.atleast_2d(origins_mm)
@@ -141,9 +145,7 @@ class SphericalCap(Surface):
     ) -> None:
         if not radius_mm > max(half_size_mm):
             raise ValueError("radius_mm must exceed the half sizes of the cap")
-        self.frame = _Frame(np.asarray(centre_mm, float), np.asarray(normal, float),
-                            np.asarray(axis_s, float))
-        self.half_size_mm = half_size_mm
+        self._place(centre_mm, normal, axis_s, half_size_mm)
         self.radius_mm = float(radius_mm)
         self.sphere_centre_mm = self.frame.centre_mm - self.radius_mm * self.frame.normal
 
