@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -17,6 +16,8 @@ from app.view3d import SCALE, BenchView, click_ray_to_tissue_point
 from servo.geometry import reflect_points
 from servo.render import RenderConfig, render_background
 from servo.rig import Rig, table2_rig
+
+from ._net import port_is_free
 
 ANGLES = [np.array(q) for q in ((0.0, 0.0), (0.02, -0.01), (-0.05, 0.03), (0.2, 0.0))]
 
@@ -47,20 +48,6 @@ def _beam_polyline(view: BenchView) -> np.ndarray:
     return np.vstack([seg[:, 0], seg[-1:, 1]]) / SCALE
 
 
-def _port_is_free(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return False
-    except OSError:
-        pass
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
 
 def test_server_serves_client_and_close_releases_port(rig: Rig) -> None:
     view = BenchView(rig, port=0)
@@ -74,9 +61,9 @@ def test_server_serves_client_and_close_releases_port(rig: Rig) -> None:
         view.close()
     view.close()  # idempotent
     deadline = time.monotonic() + 5.0
-    while not _port_is_free(port) and time.monotonic() < deadline:
+    while not port_is_free(port) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert _port_is_free(port)
+    assert port_is_free(port)
     view.update(mirror_rad=np.zeros(2))  # after close: a no-op, not an error
 
 

@@ -18,7 +18,6 @@ import os
 import re
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -28,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+
+from .._net import free_port, port_is_free
 
 ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = ROOT / "artifacts" / "e2e"
@@ -39,22 +40,6 @@ CHROMIUM_ARGS = [
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 15.0
 
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _port_is_free(port: int) -> bool:
-    """Nobody listens on 127.0.0.1:port (TIME_WAIT leftovers do not count)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 class ApiError(Exception):
@@ -146,7 +131,7 @@ class ConsoleServer:
                         f"waiting unless timeout_graceful_shutdown is set). Log tail:\n"
                         f"{self.log_tail(12)}")
         deadline = time.monotonic() + 5.0
-        while not (_port_is_free(self.port) and _port_is_free(self.viser_port)):
+        while not (port_is_free(self.port) and port_is_free(self.viser_port)):
             if time.monotonic() > deadline:
                 pytest.fail(f"ports {self.port}/{self.viser_port} still in use after the "
                             f"console exited")
@@ -202,9 +187,9 @@ def artifacts_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def console_server(artifacts_dir: Path):
-    port, viser_port = _free_port(), _free_port()
+    port, viser_port = free_port(), free_port()
     while viser_port == port:
-        viser_port = _free_port()
+        viser_port = free_port()
     log_path = artifacts_dir / "console.log"
     log_path.write_text("")
     server = ConsoleServer(port, viser_port, secrets.token_urlsafe(18), log_path)
