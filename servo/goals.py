@@ -14,7 +14,8 @@ from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Goal", "PathGoal", "PointGoal", "resample_polyline"]
+__all__ = ["Goal", "LeadGoal", "PathGoal", "PointGoal", "goal_pixels", "resample_polyline",
+           "tracking_error_px"]
 
 
 class Goal(Protocol):
@@ -107,6 +108,18 @@ class PathGoal:
         return t_rel_s >= self.duration_s
 
 
+def distance_to_polyline_px(polyline_px: np.ndarray, uv_px: np.ndarray) -> float:
+    """Shortest distance (px) from a point (2,) to a polyline (N, 2)."""
+    p = np.asarray(polyline_px, float)
+    a, b = p[:-1], p[1:]
+    ab = b - a
+    den = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", np.asarray(uv_px) - a, ab) / np.where(den > 0, den, 1),
+                0.0, 1.0)
+    closest = a + t[:, None] * ab
+    return float(np.min(np.linalg.norm(closest - uv_px, axis=1)))
+
+
 def _project_on_line(line: np.ndarray, uv: np.ndarray) -> np.ndarray:
     a, b, c = line
     d = a * uv[0] + b * uv[1] + c
@@ -168,3 +181,26 @@ class LeadGoal:
 
     def finished(self, t_rel_s: float) -> bool:
         return self.inner.finished(t_rel_s)
+
+
+def goal_pixels(goal: Goal) -> dict[str, np.ndarray]:
+    """Every pixel a goal may ask for, per camera: (N, 2) (a point: N = 1; a path: its
+    vertices). For no-fire-zone checks."""
+    inner = goal.inner if isinstance(goal, LeadGoal) else goal
+    if isinstance(inner, PathGoal):
+        return dict(inner.paths)
+    if isinstance(inner, PointGoal):
+        return {c: p.reshape(1, 2) for c, p in inner.pixels.items()}
+    raise TypeError(f"unknown goal type {type(goal).__name__}")
+
+
+def tracking_error_px(goal: Goal, t_rel_s: float, spots: dict[str, np.ndarray],
+                      desired: dict[str, np.ndarray]) -> dict[str, float]:
+    """How far the spot is from where the goal wants it, per camera (px): the distance to
+    the desired pixel for a point (and at a path's end), to the path itself while a path is
+    being followed (the desired point runs ahead of the spot by design, see
+    :class:`PathGoal`)."""
+    inner = goal.inner if isinstance(goal, LeadGoal) else goal
+    if isinstance(inner, PathGoal) and not inner.finished(t_rel_s):
+        return {c: distance_to_polyline_px(inner.paths[c], spots[c]) for c in desired}
+    return {c: float(np.hypot(*(spots[c] - desired[c]))) for c in desired}

@@ -1,10 +1,20 @@
 """The servo loop: sense -> detect -> control -> actuate at a fixed period (paper Fig. 5).
 
 One :meth:`ServoLoop.step` is one loop period: grab a frame per camera, detect the spot,
-compute the beam angular velocity with the chosen law, turn it into mirror axis rates and
-command the driver, then let the period elapse. Each step returns a :class:`Telemetry`
-record. When the spot is lost in any camera of the mode the mirror is *held*, never moved
-blindly.
+check for faults, compute the beam angular velocity with the chosen law, turn it into mirror
+axis rates and command the driver, gate the treatment laser, then let the period elapse.
+Each step returns a :class:`Telemetry` record.
+
+Safety (:mod:`servo.safety`) is enforced here, not by any user interface:
+
+- spot missing in a camera of the mode for one frame: the mirror is *held*, never moved
+  blindly; for ``lost_frames`` (2) frames: ``spot_lost`` fault;
+- a fault (spot lost, stale camera frame, loop overrun, mirror at its limit, a non-finite
+  value, an internal error) or a stop: in the same step, the treatment laser goes to
+  STANDBY, servoing stops, the goals are dropped and the mirror is held; it stays latched
+  until :meth:`ServoLoop.reset`, and the laser needs a new :meth:`ServoLoop.arm`;
+- operator presence (heartbeats) lapsing: laser STANDBY, and motion started under it stops;
+- the laser emits only while every :class:`servo.safety.FireConditions` holds.
 """
 
 from __future__ import annotations
@@ -28,14 +38,16 @@ from .control import (
 )
 from .detect import Spot, SpotDetector
 from .geometry import pixels2bearings
-from .goals import Goal, PointGoal
+from .goals import Goal, PointGoal, goal_pixels, tracking_error_px
 from .mirror import MirrorDriver, TipTiltGeometry
+from .safety import FireConditions, LaserInterlock, LaserState, SafetyConfig, SafetyError
+from .zones import NoFireZone, ZoneSet
 
 __all__ = ["Bench", "LoopConfig", "ServoLoop", "ServoState", "Telemetry"]
 
 Mode = Literal["mono", "stereo"]
 LawName = Literal["geodesic", "linear"]
-ServoState = Literal["idle", "servoing", "converged", "spot_lost"]
+ServoState = Literal["idle", "servoing", "converged", "spot_lost", "fault", "stopped"]
 MODE_CAMERAS: dict[str, tuple[str, ...]] = {"mono": ("left",), "stereo": ("left", "right")}
 
 
@@ -55,6 +67,13 @@ class Bench(Protocol):
     def grab(self) -> dict[str, np.ndarray]: ...
 
     def advance(self, dt_s: float) -> None: ...
+
+    # Optional: ``frame_ages_s() -> {camera: age of the last grabbed frame (s)}`` for the
+    # stale-frame check, and ``treatment`` (a :class:`servo.safety.TreatmentLaser`).
+
+
+def _finite(*values) -> bool:
+    return all(np.all(np.isfinite(np.asarray(v, float))) for v in values if v is not None)
 
 
 @dataclass(frozen=True)
@@ -112,6 +131,8 @@ class Telemetry:
     detect_s: float
     control_s: float
     event: str | None = None
+    laser: str = "standby"  # treatment laser: "standby" | "ready" | "emitting"
+    faults: tuple[str, ...] = ()  # latched fault codes (see servo.safety)
 
     def to_json(self) -> dict:
         return {
@@ -126,6 +147,7 @@ class Telemetry:
             "error_px": self.error_px, "omega": list(self.omega_rad_s),
             "mirror_rad": list(self.mirror_rad), "command_rad": list(self.command_rad),
             "volts": list(self.output_v), "event": self.event,
+            "laser": self.laser, "faults": list(self.faults),
         }
 
 
@@ -148,6 +170,9 @@ class ServoLoop:
     config : :class:`LoopConfig`.
     detect : ``f(camera, image) -> Spot | None``; default one :class:`SpotDetector` per camera.
         Benches without images (geometry-only simulation) provide ``ideal_spots()`` instead.
+    safety : thresholds of the laser interlock and of fault detection.
+    clock : ``() -> s``, the time base of heartbeats and faults: the loop's own simulated
+        time by default; the real-time console passes ``time.monotonic``.
     """
 
     def __init__(
@@ -158,6 +183,8 @@ class ServoLoop:
         calibration: Calibration | None = None,
         config: LoopConfig | None = None,
         detect: Callable[[str, np.ndarray], Spot | None] | None = None,
+        safety: SafetyConfig | None = None,
+        clock: Callable[[], float] | None = None,
     ) -> None:
         self.bench = bench
         self.kinematics = kinematics
@@ -177,6 +204,14 @@ class ServoLoop:
         self.last_frames: dict[str, np.ndarray] = {}
         self.last_spots: dict[str, Spot | None] = {}
         self._law = self._make_law(self.config)
+        self.safety = safety or SafetyConfig()
+        self.clock: Callable[[], float] = clock or (lambda: self.t_s)
+        self.interlock = LaserInterlock(self.safety, getattr(bench, "treatment", None))
+        self.zones = ZoneSet()
+        self._lost_n = 0
+        self._presence = False
+        self._frame_ages: dict[str, float] = {}
+        self.last_tracked_rad: np.ndarray | None = None  # mirror angles, spot seen everywhere
 
     # -- configuration ----------------------------------------------------------------------
     def _make_law(self, cfg: LoopConfig):
@@ -205,6 +240,10 @@ class ServoLoop:
             raise ValueError(f"unknown setting(s): {sorted(unknown)}")
         new = replace(self.config, **changes)
         law = self._make_law(new)
+        orphans = self.zones.cameras() - set(new.cameras)
+        if orphans:
+            raise ValueError(f"no-fire zones are drawn on the {sorted(orphans)} image(s), "
+                             f"which {new.mode} mode does not use: delete them first")
         mode_changed = new.mode != self.config.mode
         self.config, self._law = new, law
         if mode_changed:
@@ -227,14 +266,40 @@ class ServoLoop:
     def set_target(self, pixels: Mapping[str, Iterable[float]]) -> None:
         """Replace all goals by one desired spot (pixels per camera of the mode)."""
         goal = PointGoal(self._check_pixels(pixels))
+        self._check_goal(goal)
         self._goals.clear()
         self._start_goal(goal)
 
-    def add_goal(self, goal: Goal) -> None:
-        """Queue a goal; it starts when the ones before it are reached."""
+    def _check_goal(self, goal: Goal) -> None:
+        """Raises SafetyError while a fault or stop is latched, or when the goal enters a
+        no-fire zone (a point inside, a path crossing one); ValueError when it lacks a
+        camera of the mode."""
         missing = set(self.config.cameras) - set(goal.cameras)
         if missing:
             raise ValueError(f"goal lacks camera(s) {sorted(missing)} for {self.config.mode}")
+        if self.interlock.faults:
+            raise SafetyError(f"no new goal: {self.interlock.describe_faults()}; reset first")
+        hit = self.zone_violation(goal_pixels(goal))
+        if hit is not None:
+            zone, i, what = hit
+            raise SafetyError(f"{what} {i} lies in no-fire zone {zone.id} "
+                              f"({zone.camera} image)" if what == "path point" else
+                              f"target lies in no-fire zone {zone.id} ({zone.camera} image)")
+
+    def zone_violation(self, pixels: Mapping[str, np.ndarray]
+                       ) -> tuple[NoFireZone, int, str] | None:
+        """The first no-fire zone entered by points (N = 1) or paths (N > 1) given per camera
+        (N, 2): (zone, index, "target" | "path point"), or None."""
+        pts = {c: np.asarray(p, float).reshape(-1, 2) for c, p in pixels.items()}
+        crossing = self.zones.crossing(pts)
+        if crossing is None:
+            return None
+        zone, i = crossing
+        return zone, i, "path point" if len(pts[zone.camera]) > 1 else "target"
+
+    def add_goal(self, goal: Goal) -> None:
+        """Queue a goal; it starts when the ones before it are reached."""
+        self._check_goal(goal)
         if self._goal is None:
             self._start_goal(goal)
         else:
@@ -243,6 +308,8 @@ class ServoLoop:
     def queue_targets(self, targets: Iterable[Mapping[str, Iterable[float]]]) -> None:
         goals = [PointGoal(self._check_pixels(t)) for t in targets]  # validate all first
         for g in goals:
+            self._check_goal(g)
+        for g in goals:
             self.add_goal(g)
 
     def clear_goals(self) -> None:
@@ -250,7 +317,7 @@ class ServoLoop:
         self._goal = None
         self._last_desired = None
         self.bench.driver.hold()
-        if self.state != "spot_lost":
+        if self.state not in ("spot_lost", "fault", "stopped"):
             self.state = "idle"
 
     def drop_last_goal(self) -> bool:
@@ -280,6 +347,9 @@ class ServoLoop:
             self.state = "servoing"
 
     def start(self) -> None:
+        """Start servoing (SafetyError while a fault or stop is latched)."""
+        if self.interlock.faults:
+            raise SafetyError(f"cannot start: {self.interlock.describe_faults()}; reset first")
         self.enabled = True
         self.state = "servoing" if self._goal is not None else "idle"
 
@@ -287,7 +357,81 @@ class ServoLoop:
         """Stop servoing and hold the mirror where it is (goals are kept)."""
         self.enabled = False
         self.bench.driver.hold()
-        self.state = "idle"
+        if self.state not in ("fault", "stopped"):
+            self.state = "idle"
+
+    # -- safety -----------------------------------------------------------------------------
+    @property
+    def laser(self) -> LaserState:
+        return self.interlock.state
+
+    @property
+    def faults(self) -> list:
+        return list(self.interlock.faults)
+
+    def arm(self) -> LaserState:
+        """Treatment laser STANDBY -> READY (SafetyError with a fault or stop latched)."""
+        return self.interlock.arm(self.clock())
+
+    def disarm(self) -> LaserState:
+        state = self.interlock.disarm()
+        self.interlock.update(self.clock(), self.interlock.conditions)
+        return state
+
+    def heartbeat(self, fire: bool) -> None:
+        """Operator presence (every 100 ms from the page); ``fire``: hold-to-fire pressed."""
+        self.interlock.heartbeat(self.clock(), fire)
+
+    def trip(self, code: str, message: str) -> None:
+        """Latch a fault now: laser STANDBY, servoing stopped, goals dropped, mirror held."""
+        self.interlock.trip(code, message, self.clock())
+        self._goals.clear()
+        self._goal = None
+        self._last_desired = None
+        self.enabled = False
+        self.bench.driver.hold()
+        self.state = "stopped" if all(f.code == "stop" for f in self.interlock.faults) \
+            else "fault"
+
+    def emergency_stop(self) -> None:
+        """The laser stop: latches (as the ``stop`` fault) until :meth:`reset`."""
+        self.trip("stop", "stop requested")
+
+    def reset(self) -> list:
+        """Clear latched faults and the stop, once their causes are gone (SafetyError names
+        the one that is still there). The laser stays in STANDBY until armed again."""
+        stale = {c: a for c, a in self._frame_ages.items()
+                 if c in self.config.cameras and a > self.safety.stale_frame_s}
+        if stale:
+            c, a = next(iter(stale.items()))
+            raise SafetyError(f"cannot reset: the {c} camera frame is still stale "
+                              f"({a * 1e3:.0f} ms old)")
+        st = self.bench.driver.status()
+        if not _finite(st.angles_rad, st.command_rad, st.output_v, self.bench.m_z()):
+            raise SafetyError("cannot reset: the mirror reports non-finite values")
+        cleared = self.interlock.reset()
+        self._lost_n = 0
+        if self.state in ("fault", "stopped"):
+            self.state = "idle"
+        return cleared
+
+    def recover(self) -> np.ndarray:
+        """Move the mirror (rate-limited, open loop, laser in STANDBY) back to where the spot
+        was last seen in every camera, e.g. after a spot_lost fault. Not while servoing."""
+        if self.enabled:
+            raise SafetyError("stop servoing before moving the mirror back")
+        if self.last_tracked_rad is None:
+            raise SafetyError("the spot has not been seen in every camera yet")
+        self.interlock.disarm()
+        self.bench.driver.command_angles(self.last_tracked_rad)
+        return self.last_tracked_rad.copy()
+
+    def add_zone(self, camera: str, points_px: Iterable[Iterable[float]]) -> NoFireZone:
+        """A no-fire zone drawn on ``camera``'s image (a camera of the mode)."""
+        if camera not in self.config.cameras:
+            raise ValueError(f"camera {camera!r} is not used in {self.config.mode} mode: a "
+                             "zone drawn there could not be enforced")
+        return self.zones.add(camera, points_px)
 
     # -- the loop ---------------------------------------------------------------------------
     def _sense(self) -> dict[str, Spot | None | np.ndarray]:
@@ -308,27 +452,62 @@ class ServoLoop:
             return np.array([s.u, s.v])
         return np.asarray(s, float)
 
-    def step(self) -> Telemetry:
+    def step(self, *, late_s: float = 0.0) -> Telemetry:
+        """One period. ``late_s``: how late the real-time caller started this step (checked
+        with the compute time against ``SafetyConfig.overrun_s``)."""
         cfg = self.config
+        now = self.clock()
         t0 = time.perf_counter()
-        sensed = self._sense()
+        found: list[tuple[str, str]] = []  # faults seen in this step: (code, message)
+        try:
+            sensed = self._sense()
+        except Exception as exc:  # a camera that fails is a fault, not a crash
+            found.append(("internal_error", f"camera read failed: {exc}"))
+            sensed = {c: None for c in self.bench.camera_names}
         t1 = time.perf_counter()
         self.last_spots = {c: s for c, s in sensed.items() if isinstance(s, Spot) or s is None}
         uv = {c: self._uv(sensed.get(c)) for c in self.bench.camera_names}
+        for c in cfg.cameras:
+            if uv[c] is not None and not _finite(uv[c]):
+                found.append(("non_finite", f"spot position in the {c} image is {uv[c]}"))
+                uv[c] = None
+        ages = getattr(self.bench, "frame_ages_s", None)
+        self._frame_ages = ages() if ages is not None else {}
+        for c in cfg.cameras:
+            age = self._frame_ages.get(c, 0.0)
+            if age > self.safety.stale_frame_s:
+                found.append(("stale_frame", f"the {c} camera frame is {age * 1e3:.0f} ms old"))
         m_z = self.bench.m_z()
+        if not _finite(m_z):
+            found.append(("non_finite", "beam direction from the mirror is not finite"))
+        lost = any(uv[c] is None for c in cfg.cameras)
+        if not lost:
+            self.last_tracked_rad = self.bench.driver.angles_rad
+        watched = (self.enabled and self._goal is not None) or self.laser != "standby"
+        self._lost_n = self._lost_n + 1 if lost and watched else 0
+        if self._lost_n >= self.safety.lost_frames:
+            gone = [c for c in cfg.cameras if uv[c] is None]
+            found.append(("spot_lost", f"no spot in the {', '.join(gone)} image for "
+                                       f"{self._lost_n} frames"))
+        if self.safety.overrun_s is not None and late_s > self.safety.overrun_s:
+            found.append(("loop_overrun", f"step started {late_s * 1e3:.1f} ms late"))
+
         omega = np.zeros(3)
         event = None
         desired: dict[str, np.ndarray] | None = None
         errors: dict[str, np.ndarray | None] = {c: None for c in cfg.cameras}
-        if self._goal is not None:
+        if self._goal is not None and not found:
             desired = self._goal.desired(self.t_s - self._goal_t0, {c: uv[c] for c in
                                                                     cfg.cameras})
-            self._last_desired = desired
-            for c in cfg.cameras:
-                if uv[c] is not None:
-                    errors[c] = uv[c] - desired[c]
-        lost = any(uv[c] is None for c in cfg.cameras)
-        if self.enabled and self._goal is not None:
+            if not all(_finite(desired[c]) for c in cfg.cameras):
+                found.append(("non_finite", "the goal gave a non-finite desired pixel"))
+                desired = None
+            else:
+                self._last_desired = desired
+                for c in cfg.cameras:
+                    if uv[c] is not None:
+                        errors[c] = uv[c] - desired[c]
+        if not found and self.enabled and self._goal is not None:
             if lost:
                 if self.state != "spot_lost":
                     event = "spot_lost"
@@ -340,15 +519,66 @@ class ServoLoop:
                     self.state = "servoing"
                 omega = self._omega(uv, desired, m_z)
                 q_cmd = self.bench.driver.command_rad
-                rates = self.kinematics.rates_from_omega(omega, q_cmd)
-                self.bench.driver.command_angles(q_cmd + rates * cfg.period_s)
-                event = self._check_reached(errors) or event
+                rates = self.kinematics.rates_from_omega(omega, q_cmd) if _finite(omega) \
+                    else np.full(2, np.nan)
+                if not _finite(rates):
+                    found.append(("non_finite", f"control output is not finite "
+                                                f"(omega {omega.round(6).tolist()})"))
+                    omega = np.zeros(3)
+                else:
+                    q_new = q_cmd + rates * cfg.period_s
+                    st = self.bench.driver.command_angles(q_new)
+                    if st.at_limit:
+                        found.append(("mirror_limit", "the command reached the mirror's "
+                                      f"limit (asked {np.round(q_new, 4).tolist()} rad)"))
+                    else:
+                        event = self._check_reached(errors) or event
+        st = self.bench.driver.status()
+        if not _finite(st.angles_rad, st.command_rad, st.output_v):
+            found.append(("non_finite", "the mirror driver reports non-finite values"))
         t2 = time.perf_counter()
+        if self.safety.overrun_s is not None and late_s + (t2 - t0) > self.safety.overrun_s:
+            found.append(("loop_overrun", f"step took {(t2 - t0) * 1e3:.1f} ms "
+                                          f"({late_s * 1e3:.1f} ms late)"))
+        if found:
+            for code, message in found:
+                self.trip(code, message)
+            omega = np.zeros(3)
+            event = "fault"
+        presence = self.interlock.presence(now)
+        if self._presence and not presence:
+            event = event or "heartbeat_lost"
+            if self.enabled:  # motion started under presence stops with it
+                self.stop()
+                self.clear_goals()
+        self._presence = presence
+        self._gate_laser(now, uv, desired, lost)
         self.bench.advance(cfg.period_s)
         tel = self._telemetry(uv, desired, errors, omega, t1 - t0, t2 - t1, event)
         self.t_s += cfg.period_s
         self._n.iteration += 1
         return tel
+
+    def _gate_laser(self, now: float, uv: dict, desired: dict | None, lost: bool) -> None:
+        """Evaluate the fire conditions for this period and set the treatment laser."""
+        cams = self.config.cameras
+        on_target = outside = False
+        if (not lost and desired is not None and self.enabled and self._goal is not None
+                and self.state in ("servoing", "converged")):
+            err = tracking_error_px(self._goal, self.t_s - self._goal_t0,
+                                    {c: uv[c] for c in cams}, desired)
+            on_target = max(err.values()) < self.safety.fire_tolerance_px
+            outside = (self.zones.containing({c: uv[c] for c in cams}) is None
+                       and self.zones.containing(desired) is None)
+        cond = FireConditions(
+            armed=self.interlock.state != "standby",
+            presence=self.interlock.fire_held(now),
+            tracked=not lost,
+            on_target=on_target,
+            outside_zones=outside,
+            no_fault=not self.interlock.faults,
+        )
+        self.interlock.update(now, cond)
 
     def _omega(self, uv: dict, desired: dict, m_z: np.ndarray) -> np.ndarray:
         x = {c: pixels2bearings(self._K[c], uv[c]) for c in self.config.cameras}
@@ -387,6 +617,8 @@ class ServoLoop:
             omega_rad_s=tuple(float(w) for w in omega),
             mirror_rad=st.angles_rad, command_rad=st.command_rad, output_v=st.output_v,
             detect_s=detect_s, control_s=control_s, event=event,
+            laser=self.interlock.state,
+            faults=tuple(f.code for f in self.interlock.faults),
         )
 
     def run(self, n_steps: int) -> list[Telemetry]:

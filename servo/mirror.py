@@ -158,6 +158,12 @@ class DriverConfig:
 
     Angles are mechanical mirror angles; the beam turns by about twice as much.
     ``angle = gain_rad_per_v * (voltage - offset_v)`` per axis.
+
+    Limits the driver enforces whatever it is asked: commands are clamped to
+    ``voltage_range_v`` and ``angle_limit_rad``; the setpoint then moves toward the request at
+    most ``max_rate_rad_s`` (per axis, per step: ``max_rate_rad_s * dt_s``), a safety rate
+    limit well under the amplifier's physical ``slew_rad_s``. A 200 px move at gain 10 needs
+    0.77 rad/s; the whole range at gain 10, 1.9 rad/s.
     """
 
     gain_rad_per_v: float = 0.01
@@ -165,6 +171,7 @@ class DriverConfig:
     voltage_range_v: tuple[float, float] = (-10.0, 10.0)
     angle_limit_rad: float = 0.095
     slew_rad_s: float = 20.0
+    max_rate_rad_s: float = 2.5
     dac_bits: int = 16
     bandwidth_hz: float = 250.0
 
@@ -175,6 +182,7 @@ class DriverConfig:
             "voltage_range_v": lo < hi,
             "angle_limit_rad": self.angle_limit_rad > 0,
             "slew_rad_s": self.slew_rad_s > 0,
+            "max_rate_rad_s": self.max_rate_rad_s > 0,
             "dac_bits": 1 <= self.dac_bits <= 32,
             "bandwidth_hz": self.bandwidth_hz > 0,
         }
@@ -207,6 +215,8 @@ class DriverStatus:
     at_limit: bool
     slew_limited: bool
     held: bool
+    rate_limited: bool = False
+    requested_rad: tuple[float, float] | None = None
 
 
 @runtime_checkable
@@ -220,7 +230,7 @@ class MirrorDriver(Protocol):
 
     @property
     def command_rad(self) -> np.ndarray:
-        """Last commanded angles after limits."""
+        """The setpoint: last command after the clamp and the rate limit."""
         ...
 
     def command_angles(self, angles_rad: np.ndarray) -> DriverStatus:
@@ -242,9 +252,10 @@ class MirrorDriver(Protocol):
 class SimulatedMirrorDriver:
     """Simulated piezo tip/tilt platform + analog controller + DAC.
 
-    Per :meth:`advance`: the output voltage moves toward the commanded one at most at the slew
-    rate, is quantised to the DAC step, and the mirror follows through a first-order lag of
-    bandwidth ``bandwidth_hz``.
+    :meth:`command_angles` clamps the request to the range. Per :meth:`advance`: the setpoint
+    moves toward the request at most at ``max_rate_rad_s`` (the safety rate limit), the output
+    voltage toward the setpoint at most at the slew rate, is quantised to the DAC step, and
+    the mirror follows through a first-order lag of bandwidth ``bandwidth_hz``.
     """
 
     config: DriverConfig = field(default_factory=DriverConfig)
@@ -254,8 +265,10 @@ class SimulatedMirrorDriver:
         q0 = check_vector(self.initial_rad, "initial_rad", size=2)
         self._limited = False
         self._slewed = False
+        self._rated = False
         self._held = False
         self._cmd_v = self._clamp_volts(self.config.angles2volts(q0))
+        self._req_v = self._cmd_v.copy()
         self._out_v = self._quantise(self._cmd_v)
         self._angles = self.config.volts2angles(self._out_v)
 
@@ -292,13 +305,25 @@ class SimulatedMirrorDriver:
     def command_angles(self, angles_rad: np.ndarray) -> DriverStatus:
         q = check_vector(angles_rad, "angles_rad", size=2)
         self._held = False
-        self._cmd_v = self._clamp_volts(self.config.angles2volts(q))
+        self._req_v = self._clamp_volts(self.config.angles2volts(q))
         return self.status()
+
+    @property
+    def requested_rad(self) -> np.ndarray:
+        """The last request after the clamp (the setpoint moves toward it)."""
+        return self.config.volts2angles(self._req_v)
+
+    def settled(self, tol_rad: float = 1e-5) -> bool:
+        """Setpoint at the request and the mirror there (within ``tol_rad``)."""
+        return bool(np.all(np.abs(self._cmd_v - self._req_v) < 1e-12) and np.all(
+            np.abs(self._angles - self.command_rad) < tol_rad))
 
     def hold(self) -> DriverStatus:
         # Hold where the mirror is now, not where the last command wanted it.
         self._cmd_v = self._clamp_volts(self.config.angles2volts(self._angles))
+        self._req_v = self._cmd_v.copy()
         self._out_v = self._quantise(self._cmd_v)
+        self._rated = False
         self._held = True
         return self.status()
 
@@ -306,6 +331,10 @@ class SimulatedMirrorDriver:
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be positive and finite, got {dt_s!r}")
         cfg = self.config
+        max_set_v = cfg.max_rate_rad_s / cfg.gain_rad_per_v * dt_s
+        want = self._req_v - self._cmd_v
+        self._rated = bool(np.any(np.abs(want) > max_set_v + 1e-12))
+        self._cmd_v = self._cmd_v + np.clip(want, -max_set_v, max_set_v)
         max_step_v = cfg.slew_rad_s / cfg.gain_rad_per_v * dt_s
         step = np.clip(self._cmd_v - self._out_v, -max_step_v, max_step_v)
         self._slewed = bool(np.any(np.abs(step) < np.abs(self._cmd_v - self._out_v) - 1e-12))
@@ -322,4 +351,6 @@ class SimulatedMirrorDriver:
             at_limit=self._limited,
             slew_limited=self._slewed,
             held=self._held,
+            rate_limited=self._rated,
+            requested_rad=tuple(self.requested_rad.tolist()),
         )

@@ -18,6 +18,7 @@ from .detect import SpotDetector
 from .mirror import DriverConfig, SimulatedMirrorDriver
 from .render import CameraRenderer, RenderConfig
 from .rig import BeamTrace, Rig, SpotView, table2_rig
+from .safety import SimulatedTreatmentLaser
 
 __all__ = ["SimulatedBench"]
 
@@ -52,7 +53,10 @@ class SimulatedBench:
             self.renderers = {c: CameraRenderer(self.rig, c, render) for c in self.rig.cameras}
         self.time_s = 0.0
         self.occluded: set[str] = set()  # cameras whose view of the spot is blocked (tests)
-        self.laser_on = True
+        self.frozen: set[str] = set()  # cameras that keep delivering their last frame (tests)
+        self.laser_on = True  # the aiming beam
+        self.treatment = SimulatedTreatmentLaser()  # gated by the loop's interlock
+        self._last: dict[str, tuple[float, object]] = {}  # camera -> (stamp_s, frame/spot)
 
     @property
     def camera_names(self) -> list[str]:
@@ -70,11 +74,25 @@ class SimulatedBench:
         """Ground-truth beam trace and spot views at the mirror's actual angles."""
         return self.rig.spot_views(self.rig.steering.beam_direction(self.driver.angles_rad))
 
+    def _fresh(self, camera: str, make):
+        """A new frame (or spot) from ``make()``, or the last one again if the camera is
+        frozen; stamps it."""
+        if camera in self.frozen and camera in self._last:
+            return self._last[camera][1]
+        value = make()
+        self._last[camera] = (self.time_s, value)
+        return value
+
+    def frame_ages_s(self) -> dict[str, float]:
+        """Age (s, bench time) of the last frame delivered per camera."""
+        return {c: self.time_s - t for c, (t, _) in self._last.items()}
+
     def ideal_spots(self) -> dict[str, np.ndarray | None]:
         """Exact spot pixels per camera (None when not visible): a perfect detector."""
         _, views = self.truth()
-        return {c: (v.uv_px if v.visible and c not in self.occluded and self.laser_on
-                    else None) for c, v in views.items()}
+        return {c: self._fresh(c, lambda v=v, c=c: (
+            v.uv_px if v.visible and c not in self.occluded and self.laser_on else None))
+            for c, v in views.items()}
 
     def grab(self) -> dict[str, np.ndarray]:
         """One frame per camera at the current mirror position."""
@@ -84,15 +102,23 @@ class SimulatedBench:
         out = {}
         for c, r in self.renderers.items():
             show = self.laser_on and c not in self.occluded
-            out[c] = r.render(views[c] if show else None)
+            out[c] = self._fresh(c, lambda r=r, c=c, show=show: r.render(views[c] if show
+                                                                          else None))
         return out
 
     def advance(self, dt_s: float) -> None:
         self.driver.advance(dt_s)
+        self.treatment.advance(dt_s)
         self.time_s += dt_s
 
     def settle(self, duration_s: float = 0.05, dt_s: float = 0.002) -> None:
+        """Let ``duration_s`` pass, longer if needed (up to 2 s) for the rate-limited mirror
+        to reach the last command."""
         for _ in range(int(round(duration_s / dt_s))):
+            self.advance(dt_s)
+        for _ in range(int(round(2.0 / dt_s))):
+            if self.driver.settled():
+                break
             self.advance(dt_s)
 
     # -- weak calibration -------------------------------------------------------------------

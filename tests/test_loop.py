@@ -49,7 +49,7 @@ def test_rendered_loop_converges_under_0p2_px(bench_and_cal, mode, law):
         assert max(err.values()) < 0.2, err
 
 
-def test_spot_lost_holds_the_mirror_and_recovers(bench_and_cal):
+def test_spot_lost_one_frame_holds_two_frames_latch_a_fault(bench_and_cal):
     bench, cal = bench_and_cal
     bench.driver.command_angles(np.array([0.04, -0.03]))
     bench.settle(0.1)
@@ -58,17 +58,28 @@ def test_spot_lost_holds_the_mirror_and_recovers(bench_and_cal):
     loop.set_target(target)
     loop.start()
     loop.run(50)
+    # One frame without the spot: the mirror is held for that frame, then servoing resumes.
     bench.occluded.add("right")
-    tel = loop.run(3)
-    assert tel[0].state == "spot_lost" and tel[0].event == "spot_lost"
-    held = bench.driver.angles_rad
-    tel = loop.run(100)
-    assert all(t.state == "spot_lost" for t in tel)
-    assert all(np.allclose(t.omega_rad_s, 0.0) for t in tel)
-    np.testing.assert_allclose(bench.driver.angles_rad, held, atol=1e-5)  # did not move
+    tel = loop.step()
+    assert tel.state == "spot_lost" and tel.event == "spot_lost"
+    assert np.allclose(tel.omega_rad_s, 0.0)
     bench.occluded.clear()
+    tel = loop.step()
+    assert tel.event == "spot_found" and tel.state == "servoing"
+    # Two frames: a latched fault; the mirror stays where it was, even once the spot is back.
+    bench.occluded.add("right")
+    tel = loop.run(2)
+    assert tel[1].state == "fault" and tel[1].event == "fault" and "spot_lost" in tel[1].faults
+    held = bench.driver.angles_rad
+    bench.occluded.clear()
+    tel = loop.run(100)
+    assert all(t.state == "fault" and np.allclose(t.omega_rad_s, 0.0) for t in tel)
+    np.testing.assert_allclose(bench.driver.angles_rad, held, atol=1e-5)  # did not move
+    assert loop.pending_goals == 0
+    loop.reset()
+    loop.set_target(target)
+    loop.start()
     tel = loop.run(700)
-    assert any(t.event == "spot_found" for t in tel)
     assert tel[-1].state == "converged"
 
 

@@ -75,16 +75,49 @@ def test_limits_are_enforced_and_reported():
     d = SimulatedMirrorDriver(DriverConfig(angle_limit_rad=0.05))
     st = d.command_angles(np.array([0.2, -0.01]))
     assert st.at_limit
-    np.testing.assert_allclose(d.command_rad, [0.05, -0.01], atol=1e-12)
+    np.testing.assert_allclose(d.requested_rad, [0.05, -0.01], atol=1e-12)
     assert not d.command_angles(np.array([0.01, 0.01])).at_limit
     # Voltage range tighter than the angle limit.
     d2 = SimulatedMirrorDriver(DriverConfig(voltage_range_v=(-2.0, 2.0)))
     d2.command_angles(np.array([0.09, 0.0]))
-    assert d2.status().at_limit and d2.command_rad[0] == pytest.approx(0.02)
+    assert d2.status().at_limit and d2.requested_rad[0] == pytest.approx(0.02)
+
+
+def test_rate_limit_caps_the_setpoint_per_step_whatever_is_asked():
+    """The driver's own safety rate limit: the setpoint moves at most max_rate * dt per
+    step and axis toward any request (here a jump to the limit), and says so."""
+    cfg = DriverConfig(max_rate_rad_s=2.5, bandwidth_hz=1e6)
+    d = SimulatedMirrorDriver(cfg)
+    d.command_angles(np.array([0.09, -0.09]))
+    prev = d.command_rad
+    for _ in range(10):
+        d.advance(0.002)
+        st = d.status()
+        assert st.rate_limited
+        step = d.command_rad - prev
+        np.testing.assert_allclose(np.abs(step), 2.5 * 0.002, rtol=1e-9)
+        prev = d.command_rad
+    for _ in range(100):
+        d.advance(0.002)
+    assert not d.status().rate_limited and d.settled(1e-5)
+    np.testing.assert_allclose(d.angles_rad, [0.09, -0.09], atol=1e-5)
+
+
+def test_hold_writes_the_hold_value_and_cancels_the_request():
+    d = SimulatedMirrorDriver(DriverConfig(bandwidth_hz=1e6))
+    d.command_angles(np.array([0.09, 0.0]))
+    for _ in range(3):
+        d.advance(0.002)
+    d.hold()
+    here = d.angles_rad
+    for _ in range(50):
+        d.advance(0.002)
+    np.testing.assert_allclose(d.angles_rad, here, atol=1e-6)
+    np.testing.assert_allclose(d.requested_rad, d.command_rad)
 
 
 def test_slew_rate_limits_output_motion():
-    cfg = DriverConfig(slew_rad_s=1.0, bandwidth_hz=1e6)
+    cfg = DriverConfig(slew_rad_s=1.0, bandwidth_hz=1e6, max_rate_rad_s=1e3)
     d = SimulatedMirrorDriver(cfg)
     d.command_angles(np.array([0.05, 0.0]))
     d.advance(0.002)
@@ -93,7 +126,7 @@ def test_slew_rate_limits_output_motion():
 
 
 def test_dac_quantisation():
-    cfg = DriverConfig(dac_bits=8, bandwidth_hz=1e6, slew_rad_s=1e3)
+    cfg = DriverConfig(dac_bits=8, bandwidth_hz=1e6, slew_rad_s=1e3, max_rate_rad_s=1e3)
     d = SimulatedMirrorDriver(cfg)
     d.command_angles(np.array([0.0123, 0.0]))
     d.advance(0.01)
@@ -104,7 +137,7 @@ def test_dac_quantisation():
 
 
 def test_first_order_step_response():
-    cfg = DriverConfig(bandwidth_hz=100.0, slew_rad_s=1e3)
+    cfg = DriverConfig(bandwidth_hz=100.0, slew_rad_s=1e3, max_rate_rad_s=1e3)
     d = SimulatedMirrorDriver(cfg)
     d.command_angles(np.array([0.01, 0.0]))
     tau = 1.0 / (2 * math.pi * cfg.bandwidth_hz)
@@ -133,7 +166,7 @@ def test_driver_rejects_bad_commands_and_keeps_state(bad):
     d.command_angles(np.array([0.01, 0.02]))
     with pytest.raises(ValueError, match="angles_rad"):
         d.command_angles(bad)
-    np.testing.assert_allclose(d.command_rad, [0.01, 0.02], atol=1e-6)
+    np.testing.assert_allclose(d.requested_rad, [0.01, 0.02], atol=1e-6)
 
 
 def test_driver_config_rejects_bad_values():
