@@ -1,10 +1,11 @@
 """Start the surgeon console on the simulated stereo bench.
 
     laser-console [--host 127.0.0.1] [--port 8000] [--viser-port 8080] [--mode stereo]
-                  [--token TOKEN]
+                  [--token TOKEN] [--db PATH | --no-record] [--allowed-host NAME ...]
 
 Prints the page URL (with the access token) and stops cleanly on Ctrl-C / SIGTERM: the
-servo loop, frame and 3D-view threads are stopped and both ports released.
+servo loop, frame and 3D-view threads are stopped, the laser put in standby, the mirror
+held, the session recording closed and both ports released.
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ import numpy as np
 import uvicorn
 
 from servo.geometry import transform_points
+from servo.recording import default_db_path
 
-from .api import create_app
+from .api import DEFAULT_HOSTS, create_app
 from .runtime import CommandError, Console, ConsoleOptions
 
 log = logging.getLogger("laser-console")
@@ -54,6 +56,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                     help="render specular highlights on the simulated tissue")
     ap.add_argument("--token", default=os.environ.get("LASER_CONSOLE_TOKEN"),
                     help="access token (default: $LASER_CONSOLE_TOKEN, else a random one)")
+    ap.add_argument("--db", default=None,
+                    help="session recording (SQLite) file (default: $LASER_CONSOLE_DB, else "
+                         "~/.local/share/laser-console/sessions.sqlite)")
+    ap.add_argument("--no-record", action="store_true", help="do not record the session")
+    ap.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
+                    help="extra Host header value to accept (DNS-rebinding allowlist; the "
+                         "bind address and localhost are always accepted)")
     args = ap.parse_args(argv)
     for name in ("port", "viser_port"):
         p = getattr(args, name)
@@ -115,7 +124,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not _is_loopback(args.host):
         log.warning("binding %s: the console is reachable from the network; protect the "
                     "token", args.host)
-    console = Console(ConsoleOptions(mode=args.mode, specular=args.specular))
+    db = None if args.no_record else str(args.db or default_db_path())
+    console = Console(ConsoleOptions(mode=args.mode, specular=args.specular, db_path=db))
     view = publisher = None
     viser_url = None
     if not args.no_viser:
@@ -125,10 +135,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                          on_target=lambda X: target_from_3d(console, X))
         shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
         viser_url = f"http://{shown}:{view.port}"
-    app = create_app(console, token=token, viser_url=viser_url)
+    hosts = list(DEFAULT_HOSTS) + [args.host] + list(args.allowed_host)
+    if args.host in ("0.0.0.0", "::"):
+        log.warning("binding all interfaces: only Host headers in %s are accepted; add the "
+                    "machine's name or address with --allowed-host", sorted(set(hosts)))
+    app = create_app(console, token=token, viser_url=viser_url, allowed_hosts=hosts)
     # MJPEG streams never end by themselves: give open connections 2 s at shutdown.
     config = uvicorn.Config(app, host=args.host, port=args.port, log_level="warning",
-                            ws_ping_interval=20, timeout_graceful_shutdown=2.0)
+                            ws_ping_interval=20, timeout_graceful_shutdown=2.0,
+                            ws_max_size=512 * 1024, limit_concurrency=64)
     server = uvicorn.Server(config)
     console.start()
     if view is not None:
@@ -138,6 +153,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"Laser console: http://{shown}:{args.port}/?token={token}", flush=True)
     if viser_url:
         print(f"3D bench view: {viser_url}", flush=True)
+    if db:
+        print(f"Recording session {console.recorder.session_id} to {db}", flush=True)
     # uvicorn handles SIGINT/SIGTERM, shuts down, then re-raises the signal to the handler
     # that was installed before it: make that SIGTERM handler an exception, so the clean-up
     # below runs (the default one would kill the process with the mirror not held).

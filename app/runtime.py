@@ -9,13 +9,20 @@ Threads
 - *frames*: JPEG-encodes the latest frames at the camera rate for the web panes.
 
 Commands raise :class:`CommandError` (with an HTTP status the API passes on) when a request
-cannot be honoured; state is left as it was.
+cannot be honoured; state is left as it was. Safety refusals (:class:`servo.safety.
+SafetyError`: a latched fault, a no-fire zone) are 409s.
+
+Recording: with ``ConsoleOptions.db_path`` set, a :class:`servo.recording.SessionRecorder`
+gets the configuration and calibration at start, every loop record (queued, never blocking
+the loop), every fault and laser state change, and the API's audit log.
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -33,7 +40,9 @@ from servo.goals import Goal, LeadGoal, PathGoal, PointGoal, resample_polyline
 from servo.loop import MODE_CAMERAS, LoopConfig, ServoLoop, Telemetry
 from servo.matching import match_along_epipolar
 from servo.reach import beam_direction_for_targets, field_of_view_mask, mirror_angles_for
+from servo.recording import SessionRecorder
 from servo.render import RenderConfig
+from servo.safety import SafetyConfig, SafetyError
 from servo.sim import SimulatedBench
 
 log = logging.getLogger(__name__)
@@ -103,6 +112,12 @@ class ConsoleOptions:
     max_speed_px_s: float = 2000.0
     path_step_px: float = 2.0
     nominal_px_per_mm: float = 20.8  # f / working distance (1100 px / 53 mm): for mm/s paths
+    # A loop step that starts this late, or computes this long, latches loop_overrun. A
+    # general-purpose OS under load delays the 2 ms loop by up to 20-60 ms now and then
+    # (measured: python -m app.soak); a real installation needs a real-time kernel.
+    overrun_s: float = 0.1
+    fire_tolerance_px: float = 2.0
+    db_path: str | None = None  # session recording (SQLite); None: not recorded
 
 
 class Console:
@@ -116,8 +131,14 @@ class Console:
         self.options = opts = options or ConsoleOptions()
         self.bench = SimulatedBench(render=RenderConfig(specular=opts.specular))
         self.calibration: Calibration = self.bench.calibrate()
+        self.safety = SafetyConfig(overrun_s=opts.overrun_s,
+                                   fire_tolerance_px=opts.fire_tolerance_px)
         self.loop = ServoLoop(self.bench, self.bench.rig.steering, calibration=self.calibration,
-                              config=LoopConfig(mode=opts.mode, period_s=opts.period_s))
+                              config=LoopConfig(mode=opts.mode, period_s=opts.period_s),
+                              safety=self.safety, clock=time.monotonic)
+        self.recorder: SessionRecorder | None = None
+        self._seen_laser = self.loop.laser
+        self._seen_faults: tuple[str, ...] = ()
         self.size_px = {c: (cam.width_px, cam.height_px)
                         for c, cam in self.bench.rig.cameras.items()}
         self._commands: SimpleQueue[tuple[Callable[[], Any], Future]] = SimpleQueue()
@@ -134,6 +155,7 @@ class Console:
         self._loop_rate = _RateMeter(0.5)
         self._frame_rate = _RateMeter(1.0)
         self.overruns = 0
+        self.max_late_s = 0.0
         self._warnings: deque[tuple[float, str]] = deque(maxlen=16)
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -141,7 +163,22 @@ class Console:
         if self._threads:
             return self
         self._stop.clear()
-        self._step_once()  # frames and a snapshot exist before the first request
+        if self.options.db_path is not None and self.recorder is None:
+            self.recorder = SessionRecorder(self.options.db_path)
+            self.recorder.start_session(
+                config={"options": {k: getattr(self.options, k) for k in
+                                    self.options.__dataclass_fields__},
+                        "loop": self.config(), "safety": self._safety_json(),
+                        "driver": {k: getattr(self.bench.driver.config, k) for k in
+                                   self.bench.driver.config.__dataclass_fields__}},
+                calibration=self.calibration.to_json(),
+                meta={"bench": "simulated Table II", "python": sys.version.split()[0],
+                      "image_size_px": {c: list(wh) for c, wh in self.size_px.items()}})
+        # Python switches threads every 5 ms by default: make the GIL change hands more
+        # often so the 2 ms loop is not kept waiting behind a request thread.
+        sys.setswitchinterval(0.0005)
+        gc.freeze()  # start-up objects (bench, calibration, textures) leave the GC's scans
+        self._step_once(0.0)  # frames and a snapshot exist before the first request
         for name, target in (("servo-loop", self._run_loop), ("frames", self._run_frames)):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -155,7 +192,12 @@ class Console:
         for t in self._threads:
             t.join(timeout=5.0)
         self._threads.clear()
+        self.loop.interlock.disarm()
         self.bench.driver.hold()
+        if self.recorder is not None:
+            self.recorder.event("servo", "shutdown", "console stopped: laser standby, "
+                                "mirror held", t_s=self.loop.t_s)
+            self.recorder.close()
         # Fail any command still queued so no caller waits forever.
         while True:
             try:
@@ -176,15 +218,45 @@ class Console:
         return bool(self._threads) and not self._stop.is_set()
 
     # -- threads -----------------------------------------------------------------------------
-    def _step_once(self) -> Telemetry:
-        tel = self.loop.step()
+    def _step_once(self, late_s: float) -> Telemetry:
+        tel = self.loop.step(late_s=late_s)
         with self._lock:
             self._last = tel
             self._history.append(tel)
             self._frames = self.loop.last_frames
         if tel.event == "spot_lost":
             self._warn("spot lost: mirror held")
+        elif tel.event == "heartbeat_lost":
+            self._warn("operator presence lost: laser standby, servo stopped")
+        self._record(tel)
         return tel
+
+    def _record(self, tel: Telemetry) -> None:
+        """Telemetry to the recorder (queued), and the laser/fault transitions as events."""
+        rec = self.recorder
+        if tel.laser != self._seen_laser:
+            if rec is not None:
+                rec.event("laser", tel.laser, f"{self._seen_laser} -> {tel.laser}", t_s=tel.t_s)
+            self._seen_laser = tel.laser
+        if tel.faults != self._seen_faults:
+            new = [f for f in self.loop.faults if f.code not in self._seen_faults]
+            for f in new:
+                log.warning("fault %s: %s", f.code, f.message)
+                self._warn(f"fault: {f.message}")
+                if rec is not None:
+                    rec.event("fault", f.code, f.message, t_s=tel.t_s)
+            self._seen_faults = tel.faults
+        if tel.event in ("heartbeat_lost", "goal_reached", "converged") and rec is not None:
+            rec.event("servo", tel.event, "", t_s=tel.t_s)
+        if rec is not None:
+            rec.telemetry(tel)
+
+    def audit(self, *, client: str, command: str, args: dict | None, ok: bool, status: int,
+              result: str) -> None:
+        """One audit-log row (no-op without recording)."""
+        if self.recorder is not None:
+            self.recorder.audit(client=client, command=command, args=args, ok=ok,
+                                status=status, result=result)
 
     def _run_loop(self) -> None:
         period = self.options.period_s
@@ -193,13 +265,16 @@ class Console:
             # Commands run before the step and are answered after it: a caller that reads
             # the state once its command returned sees a record made with the command applied.
             answers = self._run_commands()
+            late_s = max(0.0, time.perf_counter() - next_t)
+            self.max_late_s = max(self.max_late_s, late_s)
             try:
-                self._step_once()
-            except Exception:  # the loop must survive anything: hold the mirror, report
-                log.exception("servo loop step failed; mirror held")
-                self.bench.driver.hold()
-                self.loop.stop()
-                self._warn("internal error in the servo loop: servo stopped, mirror held")
+                self._step_once(late_s)
+            except Exception as exc:  # the loop must survive anything: latch, hold, report
+                log.exception("servo loop step failed; fault latched, mirror held")
+                try:
+                    self.loop.trip("internal_error", f"servo loop step failed: {exc!r}")
+                except Exception:
+                    self.bench.driver.hold()
             finally:
                 for fut, ok, value in answers:
                     (fut.set_result if ok else fut.set_exception)(value)
@@ -225,6 +300,8 @@ class Console:
                 continue
             try:
                 out.append((fut, True, fn()))
+            except SafetyError as exc:
+                out.append((fut, False, CommandError(409, str(exc))))
             except Exception as exc:  # handed to the caller, never kills the loop
                 out.append((fut, False, exc))
         return out
@@ -262,8 +339,11 @@ class Console:
 
     def submit(self, fn: Callable[[], Any], *, timeout_s: float = 5.0) -> Any:
         """Run ``fn`` in the loop thread between two steps; returns its result or raises."""
-        if not self.running:
-            return fn()  # not started (tests, start-up): nothing else touches the loop
+        if not self.running:  # not started (tests, start-up): nothing else touches the loop
+            try:
+                return fn()
+            except SafetyError as exc:
+                raise CommandError(409, str(exc)) from exc
         fut: Future = Future()
         self._commands.put((fn, fut))
         try:
@@ -337,7 +417,19 @@ class Console:
             "mirror_rad": list(tel.mirror_rad) if tel else None,
             "warnings": self.warnings(),
             "overruns": self.overruns,
+            "laser": self.loop.laser,
+            "faults": [f.to_json() for f in self.loop.faults],
+            "fire_conditions": self.loop.interlock.conditions.to_json(),
+            "zones": self.loop.zones.to_json(),
+            "recording": None if self.recorder is None else {
+                "session": self.recorder.session_id, "dropped": self.recorder.dropped},
         }
+
+    def _safety_json(self) -> dict:
+        s = self.safety
+        return {"heartbeat_timeout_s": s.heartbeat_timeout_s,
+                "fire_tolerance_px": s.fire_tolerance_px, "lost_frames": s.lost_frames,
+                "stale_frame_s": s.stale_frame_s, "overrun_s": s.overrun_s}
 
     # -- commands (run in the loop thread through submit) --------------------------------------
     def _check_camera(self, camera: str) -> None:
@@ -381,6 +473,10 @@ class Console:
             if not _shows_tissue(frames[other], m.uv_px):
                 raise CommandError(409, f"{label} is not visible in the {other} image")
             pixels[other] = m.uv_px
+        hit = self.loop.zone_violation(pixels)
+        if hit is not None:
+            raise CommandError(409, f"{label} lies in no-fire zone {hit[0].id} "
+                                    f"({hit[0].camera} image)")
         self._check_reachable(pixels, label)
         return pixels
 
@@ -412,6 +508,8 @@ class Console:
         """In the loop thread: replace the goals (fails if the mode changed meanwhile)."""
         if self.loop.config.mode != mode:
             raise CommandError(409, "the mode changed while the request was prepared")
+        for g in goals:  # all checked (latched faults, zones) before anything is replaced
+            self.loop.check_goal(g)
         self.loop.clear_goals()
         for g in goals:
             self.loop.add_goal(g)
@@ -503,6 +601,11 @@ class Console:
         else:
             for k in range(0, len(lead), 4):
                 self._resolve(camera, lead[k], frames, label=f"path point {k}")
+        hit = self.loop.zone_violation(paths)
+        if hit is not None:
+            zone, i, _ = hit
+            raise CommandError(409, f"the path crosses no-fire zone {zone.id} ({zone.camera} "
+                                    f"image) at {paths[zone.camera][i].round(1).tolist()}")
         return paths, float(speed_px_s)
 
     def set_path(self, camera: str, points: Sequence[Sequence[float]], *,
@@ -541,11 +644,76 @@ class Console:
         return self.submit(lambda: (self.loop.stop(), {"servo": self.loop.state})[1])
 
     def emergency_stop(self) -> dict:
-        """Immediate stop: hold the mirror, clear every goal."""
+        """The stop: laser STANDBY, mirror held, every goal cleared; latched until
+        :meth:`reset`."""
         def run() -> dict:
-            self.loop.stop()
-            self.loop.clear_goals()
-            return {"servo": self.loop.state, "pending_goals": 0}
+            self.loop.emergency_stop()
+            return {"servo": self.loop.state, "pending_goals": 0, "laser": self.loop.laser}
+        return self.submit(run)
+
+    def reset(self) -> dict:
+        """Clear the latched stop and faults (409 naming a cause that is still there)."""
+        def run() -> dict:
+            cleared = self.loop.reset()
+            return {"cleared": [f.code for f in cleared], "faults": [],
+                    "servo": self.loop.state, "laser": self.loop.laser}
+        return self.submit(run)
+
+    def arm(self) -> dict:
+        return self.submit(lambda: {"laser": self.loop.arm()})
+
+    def disarm(self) -> dict:
+        return self.submit(lambda: {"laser": self.loop.disarm()})
+
+    def heartbeat(self, fire: bool) -> dict:
+        def run() -> dict:
+            self.loop.heartbeat(fire)
+            return {"laser": self.loop.laser, "fire": fire}
+        return self.submit(run)
+
+    def release_presence(self) -> None:
+        """The operator's client went away: end presence now (laser STANDBY within one
+        period; motion started under it stops), without waiting for the timeout."""
+        def run() -> None:
+            self.loop.interlock.release_presence()
+        self.submit(run)
+
+    def recover(self) -> dict:
+        """Move the mirror back to where the spot was last seen in every camera."""
+        def run() -> dict:
+            q = self.loop.recover()
+            return {"mirror_rad": q.tolist()}
+        return self.submit(run)
+
+    def zones(self) -> dict:
+        return {"zones": self.loop.zones.to_json()}
+
+    def add_zone(self, camera: str, points: Sequence[Sequence[float]]) -> dict:
+        self._check_camera(camera)
+        pts = np.asarray(points, float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
+            raise CommandError(422, "points must be a list of finite [u, v] pairs")
+        for i, p in enumerate(pts):
+            self._check_in_image(camera, p, what=f"zone vertex {i}")
+
+        def run() -> dict:
+            try:
+                return self.loop.add_zone(camera, pts).to_json()
+            except ValueError as exc:
+                raise CommandError(422, str(exc)) from exc
+        return self.submit(run)
+
+    def delete_zone(self, zone_id: int | None = None) -> dict:
+        """Delete one zone (404 if unknown) or, with None, all of them."""
+        def run() -> dict:
+            if zone_id is None:
+                self.loop.zones.clear()
+            else:
+                try:
+                    self.loop.zones.remove(zone_id)
+                except KeyError as exc:
+                    raise CommandError(404, f"no zone {zone_id}") from exc
+            return {"zones": self.loop.zones.to_json()}
         return self.submit(run)
 
     def clear(self) -> dict:
@@ -574,7 +742,8 @@ class Console:
             try:
                 self.loop.configure(**changes)
             except ValueError as exc:
-                raise CommandError(422, str(exc)) from exc
+                status = 409 if "no-fire zones" in str(exc) else 422
+                raise CommandError(status, str(exc)) from exc
             return self.config()
 
         return self.submit(run)

@@ -266,11 +266,11 @@ class ServoLoop:
     def set_target(self, pixels: Mapping[str, Iterable[float]]) -> None:
         """Replace all goals by one desired spot (pixels per camera of the mode)."""
         goal = PointGoal(self._check_pixels(pixels))
-        self._check_goal(goal)
+        self.check_goal(goal)
         self._goals.clear()
         self._start_goal(goal)
 
-    def _check_goal(self, goal: Goal) -> None:
+    def check_goal(self, goal: Goal) -> None:
         """Raises SafetyError while a fault or stop is latched, or when the goal enters a
         no-fire zone (a point inside, a path crossing one); ValueError when it lacks a
         camera of the mode."""
@@ -299,7 +299,7 @@ class ServoLoop:
 
     def add_goal(self, goal: Goal) -> None:
         """Queue a goal; it starts when the ones before it are reached."""
-        self._check_goal(goal)
+        self.check_goal(goal)
         if self._goal is None:
             self._start_goal(goal)
         else:
@@ -308,7 +308,7 @@ class ServoLoop:
     def queue_targets(self, targets: Iterable[Mapping[str, Iterable[float]]]) -> None:
         goals = [PointGoal(self._check_pixels(t)) for t in targets]  # validate all first
         for g in goals:
-            self._check_goal(g)
+            self.check_goal(g)
         for g in goals:
             self.add_goal(g)
 

@@ -193,6 +193,10 @@ class LaserInterlock:
             raise ValueError(f"fire must be a bool, got {fire!r}")
         self._heartbeat_s, self._fire = now_s, fire
 
+    def release_presence(self) -> None:
+        """The operator's client is gone: presence ends now, not at the timeout."""
+        self._heartbeat_s, self._fire = None, False
+
     def trip(self, code: str, message: str, now_s: float) -> Fault:
         """Latch a fault: STANDBY at once. The same code latches once (first cause kept)."""
         if code not in FAULT_CODES:

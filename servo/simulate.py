@@ -76,21 +76,9 @@ def write_figures(tel: Sequence[Telemetry], bench: SimulatedBench, out: Path) ->
     frames = bench.grab()
     for c in cams:
         traj = np.array([r.spots[c] if r.spots[c] else (np.nan, np.nan) for r in tel])
-        goal = tel[0].targets[c]
-        fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=100)
-        if c in frames:
-            ax.imshow(frames[c][..., ::-1], extent=(-0.5, 639.5, 479.5, -0.5))
-        ax.plot(traj[:, 0], traj[:, 1], "b-", lw=1.5, label="spot trajectory")
-        ax.plot(*traj[0], "*", color="orange", ms=12, label="initial")
-        ax.plot(*goal, "r+", ms=14, mew=2, label="desired")
-        ax.set_xlim(-0.5, 639.5)
-        ax.set_ylim(479.5, -0.5)
-        ax.set_title(f"{c} image")
-        ax.legend(loc="lower right", fontsize=8)
-        p = out / f"image_{c}.png"
-        fig.savefig(p, bbox_inches="tight")
-        plt.close(fig)
-        written.append(p)
+        goals = np.array([tel[0].targets[c]], float)
+        written.append(_image_plot(plt, out / f"image_{c}.png", traj, goals, f"{c} image",
+                                   frame=frames.get(c)))
     errors = []
     for c in cams:
         e = np.array([r.errors_px[c] if r.errors_px[c] else (np.nan, np.nan) for r in tel])
@@ -102,6 +90,32 @@ def write_figures(tel: Sequence[Telemetry], bench: SimulatedBench, out: Path) ->
     written.append(_time_plot(plt, out / "velocity.png", t, omegas,
                               "beam angular velocity (rad/s)", "Mirror velocity"))
     return written
+
+
+def _image_plot(plt, path: Path, traj_px: np.ndarray, goals_px: np.ndarray, title: str, *,
+                frame: np.ndarray | None = None, size_px: tuple[int, int] = (640, 480),
+                desired_px: np.ndarray | None = None) -> Path:
+    """One image-plane figure (u right, v down): the spot trajectory (N, 2; NaN rows where
+    it was not seen) from its first seen point, the desired spot(s) (M, 2) marked, over the
+    BGR ``frame`` when given; ``desired_px`` (K, 2): a moving desired spot, dashed."""
+    w, h = size_px
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=100)
+    if frame is not None:
+        ax.imshow(frame[..., ::-1], extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+    ax.plot(traj_px[:, 0], traj_px[:, 1], "b-", lw=1.5, label="spot trajectory")
+    seen = traj_px[np.all(np.isfinite(traj_px), axis=1)]
+    if len(seen):
+        ax.plot(*seen[0], "*", color="orange", ms=12, label="initial")
+    if desired_px is not None:
+        ax.plot(desired_px[:, 0], desired_px[:, 1], "r--", lw=1, label="desired path")
+    ax.plot(goals_px[:, 0], goals_px[:, 1], "r+", ms=14, mew=2, label="desired")
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_title(title)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+    return path
 
 
 def _time_plot(plt, path: Path, t: np.ndarray, series: list, ylabel: str, title: str) -> Path:

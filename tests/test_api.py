@@ -14,7 +14,7 @@ from app.runtime import Console, ConsoleOptions
 from servo.analysis import path_tracking_stats
 
 TOKEN = "test-token-123"
-H = {"Authorization": f"Bearer {TOKEN}"}
+H = {"Authorization": f"Bearer {TOKEN}", "X-Client-Id": "tester"}
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def console():
 
 @pytest.fixture(scope="module")
 def client(console):
-    with TestClient(create_app(console, token=TOKEN)) as c:
+    with TestClient(create_app(console, token=TOKEN, allowed_hosts=["testserver"])) as c:
         yield c
 
 
@@ -36,6 +36,8 @@ def _reset(client):
     client.patch("/api/config", json={"mode": "stereo", "law": "geodesic", "gain": 10.0,
                                       "tolerance_px": 0.2}, headers=H)
     client.post("/api/stop", headers=H)
+    client.post("/api/stop/reset", headers=H)
+    client.delete("/api/zones", headers=H)
     yield
 
 
@@ -245,11 +247,23 @@ def test_stop_holds_and_clears(client):
     r = client.post("/api/stop", headers=H)
     assert r.status_code == 200
     s = _state(client)
-    assert s["servo"] == "idle" and s["pending_goals"] == 0 and not s["enabled"]
+    assert s["servo"] == "stopped" and s["pending_goals"] == 0 and not s["enabled"]
+    assert s["laser"] == "standby" and [f["code"] for f in s["faults"]] == ["stop"]
     m0 = s["mirror_rad"]
     time.sleep(0.2)
     assert np.allclose(_state(client)["mirror_rad"], m0, atol=1e-5)  # held
     assert client.post("/api/undo", headers=H).status_code == 409
+    # The stop latches: no target, no start, no arming until it is reset.
+    for url, body in (("/api/target", {"camera": "left", "u": 300, "v": 240}),
+                      ("/api/servo/start", None), ("/api/laser/arm", None)):
+        r = client.post(url, json=body, headers=H)
+        assert r.status_code == 409 and "stop" in r.json()["detail"], (url, r.text)
+    r = client.post("/api/stop/reset", headers=H)
+    assert r.status_code == 200 and r.json()["cleared"] == ["stop"]
+    s = _state(client)
+    assert s["servo"] == "idle" and s["faults"] == [] and s["laser"] == "standby"
+    assert client.post("/api/target", json={"camera": "left", "u": 300, "v": 240},
+                       headers=H).status_code == 200
 
 
 def test_frames_and_stream(client):
@@ -270,7 +284,7 @@ def test_frames_and_stream(client):
 
 
 def test_websocket_telemetry_rate_and_commands(client):
-    with client.websocket_connect(f"/ws?token={TOKEN}") as ws:
+    with client.websocket_connect(f"/ws?token={TOKEN}&client=tester") as ws:
         n, t0 = 0, time.monotonic()
         while time.monotonic() - t0 < 1.0:
             msg = ws.receive_json()

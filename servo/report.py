@@ -1,0 +1,209 @@
+"""Figures and a JSON summary of a recorded session (like the paper's Figs. 8-9).
+
+    python -m servo.report SESSION [--db PATH] [--out DIR]
+
+``SESSION`` is a session id or ``latest``; ``--db`` defaults to
+:func:`servo.recording.default_db_path`, ``--out`` to ``out/session-<id>``. Writes
+``image_<camera>.png`` (spot trajectory in the image, u right / v down, desired spots
+marked), ``error.png`` (x and y error vs time per camera), ``velocity.png`` (beam angular
+velocity vs time) and ``laser.png`` (laser state vs time, fault events as vertical lines),
+then prints a JSON summary on stdout. Exit code 2 (message on stderr) for a missing
+database or an unknown session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sqlite3
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .recording import default_db_path, events, list_sessions, session_info, telemetry_arrays
+from .simulate import _image_plot, _time_plot
+
+__all__ = ["LASER_LEVELS", "desired_spots", "main", "write_report"]
+
+#: Laser states, bottom to top of ``laser.png``.
+LASER_LEVELS: dict[str, int] = {"standby": 0, "ready": 1, "emitting": 2}
+DEFAULT_SIZE_PX = (640, 480)  # Table II cameras, when the session meta has no image size
+
+
+def desired_spots(target_px: np.ndarray, *, min_rows: int = 5, max_spots: int = 200
+                  ) -> np.ndarray:
+    """The desired spots a session held: the target (N, 2) of every run of at least
+    ``min_rows`` consecutive identical finite rows (point goals; a path's samples change
+    every row, only its end is held). At most ``max_spots`` (the first ones), shape (M, 2).
+    """
+    tg = np.asarray(target_px, float).reshape(-1, 2)
+    if len(tg) == 0:
+        return np.empty((0, 2))
+    start = np.r_[True, np.any(tg[1:] != tg[:-1], axis=1)]  # NaN rows each start a run
+    run = np.cumsum(start) - 1
+    length = np.bincount(run)
+    firsts = np.flatnonzero(start)
+    keep = (length >= min_rows) & np.all(np.isfinite(tg[firsts]), axis=1)
+    return tg[firsts[keep]][:max_spots]
+
+
+def _cameras(tel: Mapping[str, np.ndarray]) -> list[str]:
+    stereo = bool(np.any(tel["mode"] == "stereo")) or bool(
+        np.any(np.isfinite(tel["right_u"])) or np.any(np.isfinite(tel["right_target_u"])))
+    return ["left", "right"] if stereo else ["left"]
+
+
+def _image_size(meta: Any, camera: str) -> tuple[int, int]:
+    try:
+        w, h = meta["image_size_px"][camera]
+        return int(w), int(h)
+    except (KeyError, TypeError, ValueError):
+        return DEFAULT_SIZE_PX
+
+
+def _laser_plot(plt, path: Path, t: np.ndarray, laser: np.ndarray, faults: np.ndarray,
+                fault_events: Sequence[Mapping[str, Any]]) -> Path:
+    """Laser state vs time (step plot), latched faults shaded, fault events as lines."""
+    level = np.array([LASER_LEVELS.get(s, np.nan) for s in laser], float)
+    fig, ax = plt.subplots(figsize=(6.4, 3.2), dpi=100)
+    ax.step(t, level, where="post", color="tab:red", lw=1.5, label="laser")
+    latched = np.array([bool(f) for f in faults], bool)
+    if latched.any():
+        ax.fill_between(t, -0.5, 2.5, where=latched, step="post", color="orange", alpha=0.25,
+                        label="fault latched")
+    for k, e in enumerate(fault_events):
+        ax.axvline(e["t_s"], color="k", ls="--", lw=1, label="fault event" if k == 0 else None)
+        ax.annotate(e["code"], (e["t_s"], 2.45), rotation=90, fontsize=7, va="top",
+                    ha="right")
+    ax.set_yticks(list(LASER_LEVELS.values()), list(LASER_LEVELS))
+    ax.set_ylim(-0.5, 2.5)
+    ax.set_xlabel("time (s)")
+    ax.set_title("Laser state")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def write_report(db: Path, session_id: int, out: Path) -> dict[str, Any]:
+    """Write the figures of one session into ``out`` and return the JSON summary.
+
+    Parameters
+    ----------
+    db : pathlib.Path
+        The sessions database.
+    session_id : int
+        The session.
+    out : pathlib.Path
+        Folder for the PNG files (created).
+
+    Returns
+    -------
+    dict
+        ``session_id``, ``mode``, ``started_utc``, ``ended_utc``, ``duration_s``,
+        ``n_rows``, ``n_events``, ``n_faults``, ``final_error_px`` (last finite error; None
+        when never measured) and ``files`` (paths written).
+
+    Raises
+    ------
+    KeyError
+        When there is no such session.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    info = session_info(db, session_id)
+    tel = telemetry_arrays(db, session_id)
+    evts = events(db, session_id)
+    out.mkdir(parents=True, exist_ok=True)
+    t = tel["t_s"]
+    written: list[Path] = []
+    cams = _cameras(tel)
+    for c in cams:
+        traj = np.column_stack([tel[f"{c}_u"], tel[f"{c}_v"]])
+        target = np.column_stack([tel[f"{c}_target_u"], tel[f"{c}_target_v"]])
+        goals = desired_spots(target)
+        moving = len(np.unique(target[np.all(np.isfinite(target), axis=1)], axis=0)) > len(goals)
+        written.append(_image_plot(plt, out / f"image_{c}.png", traj, goals,
+                                   f"{c} image, session {session_id}",
+                                   size_px=_image_size(info["meta"], c),
+                                   desired_px=target if moving else None))
+    errors = []
+    for c in cams:
+        errors += [(tel[f"{c}_err_x"], "-", f"{c} x"), (tel[f"{c}_err_y"], "--", f"{c} y")]
+    written.append(_time_plot(plt, out / "error.png", t, errors, "error (px)",
+                              "Error versus time"))
+    omegas = [(tel[f"omega_{k}"], "-", f"omega_{k}") for k in "xyz"]
+    written.append(_time_plot(plt, out / "velocity.png", t, omegas,
+                              "beam angular velocity (rad/s)", "Mirror velocity"))
+    faults = [e for e in evts if e["kind"] == "fault" and e["t_s"] is not None]
+    written.append(_laser_plot(plt, out / "laser.png", t, tel["laser"], tel["faults"], faults))
+    err = tel["error_px"][np.isfinite(tel["error_px"])]
+    return {
+        "session_id": session_id, "mode": info["mode"], "started_utc": info["started_utc"],
+        "ended_utc": info["ended_utc"], "duration_s": info["duration_s"],
+        "n_rows": int(len(t)), "n_events": len(evts),
+        "n_faults": sum(e["kind"] == "fault" for e in evts),
+        "final_error_px": float(err[-1]) if len(err) else None,
+        "files": [str(p) for p in written],
+    }
+
+
+def _session_arg(text: str) -> int | str:
+    if text == "latest":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a session id or 'latest': {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"session ids start at 1, got {value}")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m servo.report", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("session", type=_session_arg, metavar="SESSION",
+                    help="session id, or 'latest'")
+    ap.add_argument("--db", type=Path, default=None,
+                    help=f"sessions database (default {default_db_path()})")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="folder for the figures (default out/session-<id>)")
+    args = ap.parse_args(argv)
+    db: Path = args.db if args.db is not None else default_db_path()
+
+    def fail(message: str) -> int:
+        print(f"servo.report: {message}", file=sys.stderr)
+        return 2
+
+    if not db.is_file():
+        return fail(f"no sessions database at {db}")
+    try:
+        sessions = list_sessions(db)
+    except (ValueError, sqlite3.DatabaseError) as exc:
+        return fail(f"cannot read {db}: {exc}")
+    if args.session == "latest":
+        if not sessions:
+            return fail(f"no sessions in {db}")
+        sid = sessions[0]["id"]
+    elif args.session in {s["id"] for s in sessions}:
+        sid = args.session
+    else:
+        return fail(f"no session {args.session} in {db} (sessions: "
+                    f"{', '.join(str(s['id']) for s in sessions[:10]) or 'none'}"
+                    f"{', ...' if len(sessions) > 10 else ''})")
+    out = args.out if args.out is not None else Path("out") / f"session-{sid}"
+    summary = write_report(db, sid, out)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
