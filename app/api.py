@@ -25,9 +25,11 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, WebSocket
 from fastapi import Path as PathParam
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictBool
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.websockets import WebSocketDisconnect, WebSocketState
@@ -57,7 +59,7 @@ class TargetIn(_Strict):
     camera: Camera
     u: Finite = Field(description="column, px; (0, 0) is the centre of the top-left pixel")
     v: Finite = Field(description="row, px")
-    correct: bool = Field(False, description="stereo: correct the matched target in this "
+    correct: StrictBool = Field(False, description="stereo: correct the matched target in this "
                                              "camera instead of setting a new one")
 
 
@@ -71,11 +73,11 @@ class PathIn(_Strict):
     points: list[Point] = Field(min_length=2, max_length=2000)
     speed_px_s: Finite | None = Field(None, gt=0, le=2000)
     speed_mm_s: Finite | None = Field(None, gt=0, le=100)
-    preview: bool = False
+    preview: StrictBool = False
 
 
 class HeartbeatIn(_Strict):
-    fire: bool = Field(description="hold-to-fire pressed (true) or released (false)")
+    fire: StrictBool = Field(description="hold-to-fire pressed (true) or released (false)")
 
 
 class ZoneIn(_Strict):
@@ -233,6 +235,12 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
     @app.exception_handler(CommandError)
     async def _command_error(_: Request, exc: CommandError) -> JSONResponse:
         return JSONResponse({"detail": exc.message}, status_code=exc.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # The default handler echoes the input, which cannot be JSON when it is NaN/inf.
+        return JSONResponse({"detail": _json_safe(jsonable_encoder(exc.errors()))},
+                            status_code=422)
 
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:
@@ -567,6 +575,17 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
             pass  # shutting down
 
     return app
+
+
+def _json_safe(o: Any) -> Any:
+    """Non-finite floats (a NaN the client sent) as strings, so the answer is valid JSON."""
+    if isinstance(o, float) and not np.isfinite(o):
+        return str(o)
+    if isinstance(o, dict):
+        return {k: _json_safe(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_json_safe(v) for v in o]
+    return o
 
 
 def _json_default(o: Any) -> Any:

@@ -133,6 +133,7 @@ class Telemetry:
     event: str | None = None
     laser: str = "standby"  # treatment laser: "standby" | "ready" | "emitting"
     faults: tuple[str, ...] = ()  # latched fault codes (see servo.safety)
+    clock_s: float = 0.0  # the loop clock (heartbeats, faults) at this step
 
     def to_json(self) -> dict:
         return {
@@ -147,7 +148,7 @@ class Telemetry:
             "error_px": self.error_px, "omega": list(self.omega_rad_s),
             "mirror_rad": list(self.mirror_rad), "command_rad": list(self.command_rad),
             "volts": list(self.output_v), "event": self.event,
-            "laser": self.laser, "faults": list(self.faults),
+            "laser": self.laser, "faults": list(self.faults), "clock": self.clock_s,
         }
 
 
@@ -554,7 +555,8 @@ class ServoLoop:
         self._presence = presence
         self._gate_laser(now, uv, desired, lost)
         self.bench.advance(cfg.period_s)
-        tel = self._telemetry(uv, desired, errors, omega, t1 - t0, t2 - t1, event)
+        tel = replace(self._telemetry(uv, desired, errors, omega, t1 - t0, t2 - t1, event),
+                      clock_s=now)
         self.t_s += cfg.period_s
         self._n.iteration += 1
         return tel
