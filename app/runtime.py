@@ -166,7 +166,8 @@ class Console:
         if self.options.db_path is not None and self.recorder is None:
             self.recorder = SessionRecorder(self.options.db_path)
             self.recorder.start_session(
-                config={"options": {k: getattr(self.options, k) for k in
+                config={"mode": self.loop.config.mode,
+                        "options": {k: getattr(self.options, k) for k in
                                     self.options.__dataclass_fields__},
                         "loop": self.config(), "safety": self._safety_json(),
                         "driver": {k: getattr(self.bench.driver.config, k) for k in

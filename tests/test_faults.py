@@ -286,3 +286,17 @@ def test_client_killed_mid_path_stops_everything_within_a_period(console, client
     _wait(lambda: console.loop.state == "idle" and console.loop.pending_goals == 0, 1.0,
           "motion stopped")
     _mirror_still(console)
+
+
+def test_a_failing_camera_is_an_internal_error_fault(console):
+    def broken(c, img):
+        raise RuntimeError("camera link down")
+
+    with Presence(console):
+        _emitting_on_target(console)
+        i0 = _inject(console, lambda: setattr(console.loop, "_detect", broken))
+        _wait(lambda: console.loop.faults, 2.0, "fault")
+        recs = _records_from(console, i0 - 2)
+    _assert_safe_from(recs, i0, "internal_error")
+    assert "camera link down" in console.loop.faults[0].message
+    assert console.running  # the loop survived it
