@@ -110,7 +110,8 @@ class NoFireZone:
 
 
 class ZoneSet:
-    """The no-fire zones of a session, with stable integer ids."""
+    """The no-fire zones of a session, with stable integer ids. Readers in other threads
+    see a consistent snapshot (the loop thread is the only writer)."""
 
     def __init__(self) -> None:
         self._zones: dict[int, NoFireZone] = {}
@@ -119,8 +120,11 @@ class ZoneSet:
     def __len__(self) -> int:
         return len(self._zones)
 
+    def _snapshot(self) -> list[NoFireZone]:
+        return list(self._zones.values())  # one C call: atomic under the GIL
+
     def __iter__(self):
-        return iter(list(self._zones.values()))
+        return iter(self._snapshot())
 
     def add(self, camera: str, points_px: Iterable[Iterable[float]]) -> NoFireZone:
         zone = NoFireZone(self._next_id, camera, check_polygon(points_px))
@@ -138,11 +142,11 @@ class ZoneSet:
         self._zones.clear()
 
     def cameras(self) -> set[str]:
-        return {z.camera for z in self._zones.values()}
+        return {z.camera for z in self._snapshot()}
 
     def containing(self, pixels: Mapping[str, Iterable[float] | None]) -> NoFireZone | None:
         """The first zone containing the pixel given for its camera (None pixels skipped)."""
-        for z in self._zones.values():
+        for z in self._snapshot():
             p = pixels.get(z.camera)
             if p is not None and z.contains(p):
                 return z
@@ -150,7 +154,7 @@ class ZoneSet:
 
     def crossing(self, paths: Mapping[str, np.ndarray]) -> tuple[NoFireZone, int] | None:
         """The first zone crossed by the path of its camera, with the path index."""
-        for z in self._zones.values():
+        for z in self._snapshot():
             if z.camera in paths:
                 i = z.first_crossing(paths[z.camera])
                 if i is not None:
@@ -158,4 +162,4 @@ class ZoneSet:
         return None
 
     def to_json(self) -> list[dict]:
-        return [z.to_json() for z in self._zones.values()]
+        return [z.to_json() for z in self._snapshot()]
