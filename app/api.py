@@ -86,6 +86,10 @@ class ZoneIn(_Strict):
                                 description="polygon vertices [u, v], px")
 
 
+class ZoneRef(_Strict):
+    zone: int = Field(ge=1, le=2**31, description="zone id")
+
+
 class ConfigPatch(_Strict):
     mode: Literal["mono", "stereo"] | None = None
     law: Literal["geodesic", "linear"] | None = None
@@ -124,7 +128,7 @@ _COMMANDS: dict[str, tuple[type[BaseModel] | None, bool, str]] = {
     "heartbeat": (HeartbeatIn, True, "heartbeat"),
     "reset": (None, True, "command"),
     "zone_add": (ZoneIn, True, "command"),
-    "zone_delete": (None, True, "command"),
+    "zone_delete": (ZoneRef, True, "command"),
     "zones_clear": (None, True, "command"),
     "recover": (None, True, "command"),
     # Anyone may stop or disarm, at any rate: these only ever make things safer.
@@ -338,7 +342,8 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
     @app.delete("/api/zones/{zone_id}", dependencies=api, summary="Delete one no-fire zone")
     def delete_zone(zone_id: Annotated[int, PathParam(ge=1, le=2**31)],
                     request: Request) -> dict:
-        return rest("zone_delete", request, None, lambda: console.delete_zone(zone_id))
+        return rest("zone_delete", request, ZoneRef(zone=zone_id),
+                    lambda: console.delete_zone(zone_id))
 
     @app.post("/api/clear", dependencies=api, summary="Clear targets and paths")
     def clear(request: Request) -> dict:
@@ -462,6 +467,7 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
             "heartbeat": lambda: console.heartbeat(b.fire),
             "reset": console.reset,
             "zone_add": lambda: console.add_zone(b.camera, b.points),
+            "zone_delete": lambda: console.delete_zone(b.zone),
             "zones_clear": lambda: console.delete_zone(None),
             "recover": console.recover,
         }
@@ -479,8 +485,8 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                     "error": f"malformed command: {exc}"}
         if cmd.type == "state":
             return {"type": "reply", "id": cmd.id, "ok": True, "result": state()}
-        names = sorted({*_COMMANDS, "state"} - {"zone_delete"})
-        if cmd.type not in _COMMANDS or cmd.type == "zone_delete":
+        names = sorted({*_COMMANDS, "state"})
+        if cmd.type not in _COMMANDS:
             return {"type": "reply", "id": cmd.id, "ok": False, "status": 422,
                     "error": f"unknown command type {cmd.type!r}; one of {names}"}
         model = _COMMANDS[cmd.type][0]
