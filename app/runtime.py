@@ -229,6 +229,8 @@ class Console:
             self._warn("spot lost: mirror held")
         elif tel.event == "heartbeat_lost":
             self._warn("operator presence lost: laser standby, servo stopped")
+        elif tel.event == "overrun":
+            self._warn(f"servo loop late ({self.loop.last_overrun}): mirror held one step")
         self._record(tel)
         return tel
 
@@ -247,7 +249,8 @@ class Console:
                 if rec is not None:
                     rec.event("fault", f.code, f.message, t_s=tel.t_s)
             self._seen_faults = tel.faults
-        if tel.event in ("heartbeat_lost", "goal_reached", "converged") and rec is not None:
+        if tel.event in ("heartbeat_lost", "goal_reached", "converged", "overrun") and \
+                rec is not None:
             rec.event("servo", tel.event, "", t_s=tel.t_s)
         if rec is not None:
             rec.telemetry(tel)
@@ -418,6 +421,8 @@ class Console:
             "mirror_rad": list(tel.mirror_rad) if tel else None,
             "warnings": self.warnings(),
             "overruns": self.overruns,
+            "late_steps": self.loop.overruns,
+            "max_late_ms": round(self.max_late_s * 1e3, 1),
             "laser": self.loop.laser,
             "faults": [f.to_json() for f in self.loop.faults],
             "fire_conditions": self.loop.interlock.conditions.to_json(),

@@ -9,10 +9,12 @@ Safety (:mod:`servo.safety`) is enforced here, not by any user interface:
 
 - spot missing in a camera of the mode for one frame: the mirror is *held*, never moved
   blindly; for ``lost_frames`` (2) frames: ``spot_lost`` fault;
-- a fault (spot lost, stale camera frame, loop overrun, mirror at its limit, a non-finite
-  value, an internal error) or a stop: in the same step, the treatment laser goes to
-  STANDBY, servoing stops, the goals are dropped and the mirror is held; it stays latched
+- a fault (spot lost, stale camera frame, loop overrun while armed, mirror at its limit, a
+  non-finite value, an internal error) or a stop: in the same step, the treatment laser goes
+  to STANDBY, servoing stops, the goals are dropped and the mirror is held; it stays latched
   until :meth:`ServoLoop.reset`, and the laser needs a new :meth:`ServoLoop.arm`;
+- a loop overrun with the laser already in STANDBY: that step holds the mirror (event
+  ``"overrun"``), and servoing goes on;
 - operator presence (heartbeats) lapsing: laser STANDBY, and motion started under it stops;
 - the laser emits only while every :class:`servo.safety.FireConditions` holds.
 """
@@ -213,6 +215,8 @@ class ServoLoop:
         self._presence = False
         self._frame_ages: dict[str, float] = {}
         self.last_tracked_rad: np.ndarray | None = None  # mirror angles, spot seen everywhere
+        self.overruns = 0  # late steps in standby (held, not latched)
+        self.last_overrun: str | None = None
 
     # -- configuration ----------------------------------------------------------------------
     def _make_law(self, cfg: LoopConfig):
@@ -490,8 +494,15 @@ class ServoLoop:
             gone = [c for c in cfg.cameras if uv[c] is None]
             found.append(("spot_lost", f"no spot in the {', '.join(gone)} image for "
                                        f"{self._lost_n} frames"))
-        if self.safety.overrun_s is not None and late_s > self.safety.overrun_s:
-            found.append(("loop_overrun", f"step started {late_s * 1e3:.1f} ms late"))
+        budget = self.safety.overrun_s
+        overrun = (f"step started {late_s * 1e3:.1f} ms late"
+                   if budget is not None and late_s > budget else None)
+        # Late while the laser is in standby: nothing could emit and the mirror stood still
+        # (the driver holds only one step's request), so this step holds and servoing goes
+        # on; armed, it is a fault (the interlock was not watching).
+        hold_only = overrun is not None and self.laser == "standby"
+        if overrun is not None and not hold_only:
+            found.append(("loop_overrun", overrun))
 
         omega = np.zeros(3)
         event = None
@@ -508,7 +519,7 @@ class ServoLoop:
                 for c in cfg.cameras:
                     if uv[c] is not None:
                         errors[c] = uv[c] - desired[c]
-        if not found and self.enabled and self._goal is not None:
+        if not found and not hold_only and self.enabled and self._goal is not None:
             if lost:
                 if self.state != "spot_lost":
                     event = "spot_lost"
@@ -538,9 +549,17 @@ class ServoLoop:
         if not _finite(st.angles_rad, st.command_rad, st.output_v):
             found.append(("non_finite", "the mirror driver reports non-finite values"))
         t2 = time.perf_counter()
-        if self.safety.overrun_s is not None and late_s + (t2 - t0) > self.safety.overrun_s:
-            found.append(("loop_overrun", f"step took {(t2 - t0) * 1e3:.1f} ms "
-                                          f"({late_s * 1e3:.1f} ms late)"))
+        if overrun is None and budget is not None and late_s + (t2 - t0) > budget:
+            overrun = f"step took {(t2 - t0) * 1e3:.1f} ms ({late_s * 1e3:.1f} ms late)"
+            hold_only = self.laser == "standby" and not found
+            if not hold_only:
+                found.append(("loop_overrun", overrun))
+        if hold_only:
+            self.bench.driver.hold()  # cancel this step's command
+            omega = np.zeros(3)
+            event = "overrun"
+            self.overruns += 1
+            self.last_overrun = overrun
         if found:
             for code, message in found:
                 self.trip(code, message)

@@ -61,8 +61,9 @@ class SafetyConfig:
         a ``spot_lost`` fault; one missing frame only holds the mirror.
     stale_frame_s : a camera frame older than this is a ``stale_frame`` fault.
     overrun_s : a loop step that starts late or computes for longer than this (in total) is a
-        ``loop_overrun`` fault. ``None``: no real-time deadline (offline simulation, where
-        wall time means nothing); the console sets it.
+        ``loop_overrun`` fault while the laser is armed (in standby the step only holds the
+        mirror). ``None``: no real-time deadline (offline simulation, where wall time means
+        nothing); the console sets it.
     """
 
     heartbeat_timeout_s: float = 0.3

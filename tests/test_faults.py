@@ -181,8 +181,9 @@ def test_frozen_camera_is_a_stale_frame_fault(console, client):
         recs = _records_from(console, i0 - 2)
     i_fault = next(t.iteration for t in recs if t.faults)
     # The frame grabbed at step i0 - 1 is the last fresh one; its age grows by one period per
-    # step and passes 50 ms at step i0 - 1 + 26: that very step trips.
-    assert i_fault - (i0 - 1) == math.floor(0.05 / PERIOD_S + 1e-9) + 1
+    # step and passes 50 ms 25 or 26 steps later (the bench clock is a float sum): that very
+    # step trips.
+    assert i_fault - (i0 - 1) in (math.floor(0.05 / PERIOD_S), math.floor(0.05 / PERIOD_S) + 1)
     _assert_safe_from(recs, i_fault, "stale_frame")
     r = client.post("/api/stop/reset", headers=H)
     assert r.status_code == 409 and "stale" in r.json()["detail"]
