@@ -173,17 +173,17 @@ def test_late_step_holds_in_standby_and_latches_when_armed():
     bench = SimulatedBench(render=None, initial_rad=(0.03, -0.02))
     target = SimulatedBench(bench.rig, render=None, initial_rad=(-0.02, 0.03)).ideal_spots()
     loop = ServoLoop(bench, bench.rig.steering, calibration=bench.calibrate(),
-                     safety=SafetyConfig(overrun_s=0.01))
+                     safety=SafetyConfig(overrun_s=0.5))  # wall time alone: never
     loop.set_target(target)
     loop.start()
     loop.run(20)
     # Standby: the late step holds the mirror (no command) and servoing goes on.
-    tel = loop.step(late_s=0.02)
+    tel = loop.step(late_s=1.0)
     assert tel.event == "overrun" and not tel.faults and np.allclose(tel.omega_rad_s, 0)
     assert bench.driver.status().held and loop.overruns == 1
     tel = loop.step()
     assert tel.state == "servoing" and not np.allclose(tel.omega_rad_s, 0)
     # Armed: the same lateness is a latched fault, laser standby in that step.
     loop.arm()
-    tel = loop.step(late_s=0.02)
+    tel = loop.step(late_s=1.0)
     assert "loop_overrun" in tel.faults and tel.laser == "standby" and tel.state == "fault"
