@@ -32,7 +32,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, StrictBool
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware.trustedhost import TrustedHostMiddleware
-from starlette.websockets import WebSocketDisconnect, WebSocketState
+from starlette.websockets import WebSocketDisconnect, WebSocketDisconnected, WebSocketState
 
 from servo import recording
 
@@ -49,6 +49,9 @@ MAX_BODY_BYTES = 256 * 1024
 Camera = Literal["left", "right"]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Point = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+# Module level: with postponed annotations FastAPI resolves these names in the module.
+SessionId = Annotated[int, PathParam(ge=1, le=2**62)]
+ZoneId = Annotated[int, PathParam(ge=1, le=2**31)]
 
 
 class _Strict(BaseModel):
@@ -208,24 +211,25 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                     raise CommandError(409, str(exc)) from exc
             result = fn()
         except CommandError as exc:
-            if name != "heartbeat" or exc.status != 429:
+            if name != "heartbeat" or audit_heartbeat(client, body, exc.status):
                 console.audit(client=client, command=name, args=args, ok=False,
                               status=exc.status, result=exc.message)
             raise
-        if name != "heartbeat" or audit_heartbeat(client, body):
+        if name != "heartbeat" or audit_heartbeat(client, body, 200):
             console.audit(client=client, command=name, args=args, ok=True, status=200,
                           result=json.dumps(result, default=_json_default)[:500])
         return result
 
-    last_fire: dict[str, bool] = {}
+    last_heartbeat: dict[str, tuple[bool, int]] = {}
 
-    def audit_heartbeat(client: str, body: BaseModel | None) -> bool:
-        """Heartbeats (10 per second) are logged when ``fire`` changes, not each one."""
-        fire = bool(getattr(body, "fire", False))
-        changed = last_fire.get(client) != fire
-        last_fire[client] = fire
-        if len(last_fire) > 1000:
-            last_fire.pop(next(iter(last_fire)))
+    def audit_heartbeat(client: str, body: BaseModel | None, status: int) -> bool:
+        """Heartbeats (10 per second per page) are logged when ``fire`` or the answer
+        changes, not each one."""
+        key = (bool(getattr(body, "fire", False)), status)
+        changed = last_heartbeat.get(client) != key
+        last_heartbeat[client] = key
+        if len(last_heartbeat) > 1000:
+            last_heartbeat.pop(next(iter(last_heartbeat)))
         return changed
 
     def rest(name: str, request: Request, body: BaseModel | None, fn: Callable[[], Any]):
@@ -340,8 +344,7 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
         return rest("zones_clear", request, None, lambda: console.delete_zone(None))
 
     @app.delete("/api/zones/{zone_id}", dependencies=api, summary="Delete one no-fire zone")
-    def delete_zone(zone_id: Annotated[int, PathParam(ge=1, le=2**31)],
-                    request: Request) -> dict:
+    def delete_zone(zone_id: ZoneId, request: Request) -> dict:
         return rest("zone_delete", request, ZoneRef(zone=zone_id),
                     lambda: console.delete_zone(zone_id))
 
@@ -391,8 +394,6 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
             console.recorder.flush(timeout_s=2.0)
         return {"db": path, "current": None if console.recorder is None
                 else console.recorder.session_id, "sessions": recording.list_sessions(path)}
-
-    SessionId = Annotated[int, PathParam(ge=1, le=2**62)]
 
     @app.get("/api/sessions/{session_id}", dependencies=api,
              summary="A session: configuration, calibration, events, audit log")
@@ -531,7 +532,8 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
         async def push() -> None:
             try:
                 await _push_telemetry()
-            except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
+            except (WebSocketDisconnect, WebSocketDisconnected, RuntimeError,
+                    asyncio.CancelledError):
                 pass  # client gone: the receive side ends the session
             except Exception:
                 log.exception("telemetry push failed")
@@ -561,8 +563,8 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                 raw = await ws.receive_text()
                 reply = await run_in_threadpool(handle_command, raw, client)
                 await ws.send_text(json.dumps(reply, default=_json_default))
-        except WebSocketDisconnect:
-            pass
+        except (WebSocketDisconnect, WebSocketDisconnected, RuntimeError):
+            pass  # the client went away, possibly while its reply was being sent
         finally:
             pusher.cancel()
             # The operator's page is gone: do not wait for the heartbeat timeout.

@@ -6,6 +6,10 @@ rate limits, client identities and the request-size limit.
   ``heartbeat_timeout_s`` after the last one) or, for a script that sends no heartbeats,
   for ``command_lease_s`` after its last command. Others may watch (every GET) and may
   always *stop* and *disarm*; anything else they send is refused with 409 naming the holder.
+- Watching pages heartbeat too. So that a hiccup of the holder's heartbeats does not hand
+  control to a watcher, a lapsed lease stays reserved for its holder against *heartbeats*
+  from others for ``takeover_s``; a command (a click) takes it at once, and a holder that
+  closes its WebSocket frees it for everyone.
 - Each client gets a token bucket of commands per second (429 beyond it).
 - Request bodies over ``max_body_bytes`` are refused with 413 before they are read whole.
 """
@@ -33,9 +37,15 @@ def check_client_id(value: str) -> str:
 class LeaseHeld(Exception):
     """Another client holds the control lease."""
 
-    def __init__(self, holder: str, remaining_s: float) -> None:
-        super().__init__(f"control is held by {holder!r} (lease ends {remaining_s:.1f} s "
-                         "after its last heartbeat or command); you may watch, stop or disarm")
+    def __init__(self, holder: str, remaining_s: float, *, lapsed: bool = False) -> None:
+        if lapsed:
+            text = (f"control is held by {holder!r} (its heartbeats paused; heartbeats from "
+                    f"another client take control after {remaining_s:.1f} s, a command at "
+                    "once)")
+        else:
+            text = (f"control is held by {holder!r} (lease ends {remaining_s:.1f} s after "
+                    "its last heartbeat or command); you may watch, stop or disarm")
+        super().__init__(text)
         self.holder = holder
         self.remaining_s = remaining_s
 
@@ -56,15 +66,19 @@ class ControlLease:
         heartbeat (the laser's presence timeout).
     command_lease_s : a holder that sends no heartbeats keeps it this long after its last
         command.
+    takeover_s : after a lease lapses, heartbeats from other clients may take it only this
+        much later (commands may at once).
     """
 
     def __init__(self, *, heartbeat_timeout_s: float = 0.3, command_lease_s: float = 2.0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 takeover_s: float = 2.0, clock: Callable[[], float] = time.monotonic) -> None:
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.command_lease_s = command_lease_s
+        self.takeover_s = takeover_s
         self._clock = clock
         self._lock = threading.Lock()
         self._lease: _Lease | None = None
+        self._lapsed: tuple[str, float] | None = None  # (holder, when its lease ended)
 
     def _expiry(self, lease: _Lease) -> float:
         ends = []
@@ -76,6 +90,7 @@ class ControlLease:
 
     def _current(self, now: float) -> _Lease | None:
         if self._lease is not None and now > self._expiry(self._lease):
+            self._lapsed = (self._lease.holder, self._expiry(self._lease))
             self._lease = None
         return self._lease
 
@@ -87,6 +102,10 @@ class ControlLease:
             lease = self._current(now)
             if lease is not None and lease.holder != client:
                 raise LeaseHeld(lease.holder, self._expiry(lease) - now)
+            if lease is None and heartbeat and self._lapsed is not None:
+                holder, ended = self._lapsed
+                if holder != client and now - ended < self.takeover_s:
+                    raise LeaseHeld(holder, self.takeover_s - (now - ended), lapsed=True)
             taken = lease is None
             if taken:
                 lease = self._lease = _Lease(client, None, None)
@@ -101,6 +120,7 @@ class ControlLease:
         with self._lock:
             if self._lease is not None and self._lease.holder == client:
                 self._lease = None
+                self._lapsed = None
                 return True
             return False
 

@@ -156,6 +156,7 @@ class Console:
         self._frame_rate = _RateMeter(1.0)
         self.overruns = 0
         self.max_late_s = 0.0
+        self._snap: dict | None = None
         self._warnings: deque[tuple[float, str]] = deque(maxlen=16)
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -221,7 +222,16 @@ class Console:
     # -- threads -----------------------------------------------------------------------------
     def _step_once(self, late_s: float) -> Telemetry:
         tel = self.loop.step(late_s=late_s)
+        loop = self.loop
+        # What the state snapshot shows besides the record, taken in the same instant.
+        snap = {"pending_goals": loop.pending_goals, "enabled": loop.enabled,
+                "fire_conditions": loop.interlock.conditions.to_json()}
+        if tel.faults != self._seen_faults or self._snap is None:
+            snap["faults"] = [f.to_json() for f in loop.faults]
+        else:
+            snap["faults"] = self._snap["faults"]
         with self._lock:
+            self._snap = snap
             self._last = tel
             self._history.append(tel)
             self._frames = self.loop.last_frames
@@ -396,8 +406,15 @@ class Console:
         return list(dict.fromkeys(out))
 
     def state(self) -> dict:
-        """``GET /api/state``: a JSON snapshot (only the cameras of the mode)."""
-        tel = self.last_telemetry()
+        """``GET /api/state``: a JSON snapshot (only the cameras of the mode), all of it from
+        the last published loop step (commands are answered after that step, so a command's
+        effect shows in the state read after it)."""
+        with self._lock:
+            tel, snap = self._last, self._snap
+        if tel is None or snap is None:  # not stepped yet
+            snap = {"pending_goals": self.loop.pending_goals, "enabled": self.loop.enabled,
+                    "fire_conditions": self.loop.interlock.conditions.to_json(),
+                    "faults": [f.to_json() for f in self.loop.faults]}
         cfg = self.loop.config
         cams = cfg.cameras
 
@@ -406,7 +423,7 @@ class Console:
 
         return {
             "mode": cfg.mode,
-            "servo": self.loop.state,  # live: a stop shows at once, not one period later
+            "servo": tel.state if tel else self.loop.state,
             "law": cfg.law,
             "gain": cfg.gain,
             "tolerance_px": cfg.tolerance_px,
@@ -416,16 +433,16 @@ class Console:
             "loop_hz": round(self.loop_hz, 1),
             "fps": round(self.fps, 1),
             "t": tel.t_s if tel else 0.0,
-            "pending_goals": self.loop.pending_goals,
-            "enabled": self.loop.enabled,
+            "pending_goals": snap["pending_goals"],
+            "enabled": snap["enabled"],
             "mirror_rad": list(tel.mirror_rad) if tel else None,
             "warnings": self.warnings(),
             "overruns": self.overruns,
             "late_steps": self.loop.overruns,
             "max_late_ms": round(self.max_late_s * 1e3, 1),
-            "laser": self.loop.laser,
-            "faults": [f.to_json() for f in self.loop.faults],
-            "fire_conditions": self.loop.interlock.conditions.to_json(),
+            "laser": tel.laser if tel else self.loop.laser,
+            "faults": snap["faults"],
+            "fire_conditions": snap["fire_conditions"],
             "zones": self.loop.zones.to_json(),
             "recording": None if self.recorder is None else {
                 "session": self.recorder.session_id, "dropped": self.recorder.dropped},
