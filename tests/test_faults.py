@@ -301,3 +301,32 @@ def test_a_failing_camera_is_an_internal_error_fault(console):
     _assert_safe_from(recs, i0, "internal_error")
     assert "camera link down" in console.loop.faults[0].message
     assert console.running  # the loop survived it
+
+
+def test_session_routes_serve_the_recording(console, client):
+    import csv
+    import io
+
+    assert client.post("/api/target", json={"camera": "left", "u": 5000, "v": 1},
+                       headers=H).status_code == 422
+    r = client.get("/api/sessions", headers=H)
+    assert r.status_code == 200
+    body = r.json()
+    sid = body["current"]
+    assert sid == body["sessions"][0]["id"] and body["sessions"][0]["n_telemetry"] > 0
+    info = client.get(f"/api/sessions/{sid}", headers=H).json()
+    assert info["config"]["mode"] == "stereo" and info["calibration"]["cameras"]
+    refused = [a for a in info["audit"] if a["command"] == "target" and not a["ok"]]
+    assert refused and refused[0]["status"] == 422 and refused[0]["client"] == "surgeon"
+    assert any(e["kind"] == "fault" and e["code"] == "stop" for e in info["events"])
+    r = client.get(f"/api/sessions/{sid}/telemetry.csv", headers=H)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    rows = list(csv.DictReader(io.StringIO(r.text)))
+    it = np.array([int(row["iteration"]) for row in rows])
+    t = np.array([float(row["t_s"]) for row in rows])
+    # Every loop period since the start, none missing, up to the request (flushed first).
+    assert it[0] == 0 and np.all(np.diff(it) == 1)
+    assert np.allclose(np.diff(t), PERIOD_S, atol=1e-9)
+    assert console.last_telemetry().iteration - it[-1] < 0.5 / PERIOD_S
+    assert client.get("/api/sessions/99999", headers=H).status_code == 404
+    assert client.get("/api/sessions/99999/telemetry.csv", headers=H).status_code == 404
