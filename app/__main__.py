@@ -97,7 +97,8 @@ class ViewPublisher:
                 continue
             try:
                 self.view.update(mirror_rad=np.array(tel.mirror_rad),
-                                 frames=self.console.latest_frames(), spots=tel.spots)
+                                 frames=self.console.latest_frames(), spots=tel.spots,
+                                 laser=tel.laser)
             except Exception:  # the view is a convenience: never take the console down
                 log.exception("3D view update failed")
 

@@ -2,8 +2,16 @@
  *
  * - Telemetry arrives over the WebSocket /ws (~40 Hz); overlays and plots are redrawn every
  *   animation frame from the latest records.
- * - Commands go through the REST API (fetch with "Authorization: Bearer <token>"); refused
- *   commands show the server's message ("detail").
+ * - Commands go through the REST API (fetch with "Authorization: Bearer <token>" and
+ *   "X-Client-Id: <this page's id>"); refused commands show the server's message ("detail").
+ * - The page names itself with a client id made once per load ("page-" + 8 random
+ *   characters): the X-Client-Id header on REST calls and ?client= on the WebSocket.
+ * - Operator presence: a heartbeat {"type": "heartbeat", "fire": bool} goes over the
+ *   WebSocket every 100 ms while the page is open and visible (the console drops the
+ *   treatment laser to STANDBY 300 ms after the last one). fire is true only while the
+ *   HOLD TO FIRE button is pressed (mouse / touch) or the F key is held; release, blur,
+ *   hiding the page or leaving the button send fire=false at once. The page only asks: the
+ *   servo loop decides whether the laser emits.
  * - Image pixel convention: (0, 0) is the centre of the top-left pixel, so a pixel (u, v) is
  *   drawn on the 640x480 overlay canvas at (u + 0.5, v + 0.5).
  */
@@ -17,6 +25,9 @@
   const PLOT_WINDOW_S = 5.0;
   const HISTORY_S = 6.0;
   const MAX_SENT_POINTS = 1500;
+  const HEARTBEAT_MS = 100;
+  const ZONE_MIN_VERTEX_PX = 3; // image px: a click this close to the last vertex is ignored
+  const LASER_TEXT = { standby: "STANDBY", ready: "READY", emitting: "EMITTING" };
 
   const COLORS = {
     spot: "#39ff88",
@@ -27,6 +38,9 @@
     draft: "#ffffff",
     epipolar: "rgba(240, 240, 240, 0.75)",
     queued: "#ff9f43",
+    zone: "#ff3b3b",
+    zoneFill: "rgba(255, 40, 40, 0.16)",
+    zoneHatch: "rgba(255, 70, 70, 0.55)",
     x: "#ff6b6b",
     y: "#4fd1ff",
     z: "#c9a0ff",
@@ -128,6 +142,15 @@
     return out;
   }
 
+  /** A client id for this page load: "page-" + 8 random characters of [a-z0-9]. */
+  function makeClientId() {
+    const chars = "abcdefghijklmnopqrstuvwxyz0123456789";
+    const bytes = new Uint8Array(8);
+    if (window.crypto && crypto.getRandomValues) crypto.getRandomValues(bytes);
+    else for (let i = 0; i < 8; i++) bytes[i] = Math.floor(Math.random() * 256);
+    return "page-" + Array.from(bytes, (b) => chars[b % chars.length]).join("");
+  }
+
   function errorMessage(status, data, statusText) {
     const d = data && data.detail;
     if (typeof d === "string") return d;
@@ -144,6 +167,15 @@
 
   const S = {
     token: null,
+    clientId: makeClientId(),
+    fire: { pointer: false, key: false }, // hold-to-fire inputs currently held
+    fireSent: false,    // fire value of the last heartbeat sent
+    hb: { sent: 0, refused: 0, lastError: null, lastSent: 0, maxGapMs: 0, longGaps: [], timer: null },
+    zoneMode: false,    // drawing a no-fire zone
+    zoneDraft: null,    // {camera, points}
+    zoneClosing: false, // its POST is on the way
+    zonesKey: "",
+    faultsKey: "",
     info: null,
     F: null,
     size: { left: { width: 640, height: 480 }, right: { width: 640, height: 480 } },
@@ -206,7 +238,7 @@
   }
 
   async function api(method, path, body) {
-    const headers = {};
+    const headers = { "X-Client-Id": S.clientId };
     if (S.token) headers.Authorization = "Bearer " + S.token;
     if (body !== undefined) headers["Content-Type"] = "application/json";
     let res;
@@ -251,6 +283,7 @@
     const when = new Date().toLocaleTimeString();
     S.lastError = text;
     $("last-error-text").textContent = `${when} — ${text}`;
+    $("last-error-text").title = text;
     $("last-error").hidden = false;
   }
 
@@ -357,23 +390,27 @@
   function connectWs() {
     if (S.ws && (S.ws.readyState === WebSocket.OPEN || S.ws.readyState === WebSocket.CONNECTING)) return;
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
-    const ws = new WebSocket(`${proto}//${location.host}/ws?token=${encodeURIComponent(S.token)}`);
+    const ws = new WebSocket(`${proto}//${location.host}/ws?token=${encodeURIComponent(S.token)}` +
+                             `&client=${encodeURIComponent(S.clientId)}`);
     S.ws = ws;
     setConn("connecting");
     ws.onopen = () => {
       S.wsRetryMs = 500;
       setConn("open");
+      sendHeartbeat();
       backfill();
     };
     ws.onmessage = (ev) => {
       let msg;
       try { msg = JSON.parse(ev.data); } catch (_) { return; }
       if (msg.type === "telemetry") onTelemetry(msg);
+      else if (msg.type === "reply") onReply(msg);
     };
     ws.onclose = (ev) => {
       if (S.ws !== ws) return;
       S.ws = null;
       setConn("closed");
+      releaseFire(); // no link, no presence: the console drops the laser to standby
       if (ev.code === 1008) {
         // Token or origin refused: ask the REST API which one, it shows the banner.
         api("GET", "/api/state").catch(() => {});
@@ -401,6 +438,86 @@
                        stale: "no telemetry" }[state] || state;
   }
 
+  // -- operator presence: heartbeats and hold-to-fire ---------------------------------------------
+
+  function pageVisible() {
+    return document.visibilityState === "visible";
+  }
+
+  function fireWanted() {
+    return S.fire.pointer || S.fire.key;
+  }
+
+  /** One heartbeat over the WebSocket (fire = hold-to-fire held). Not while the page is
+   * hidden, except `release`: the fire=false that goes out at once when firing ends. */
+  function sendHeartbeat(release = false) {
+    const ws = S.ws;
+    if (!ws || ws.readyState !== WebSocket.OPEN) return;
+    if (!pageVisible() && !release) return;
+    const fire = fireWanted() && pageVisible();
+    const now = performance.now();
+    if (S.hb.lastSent) {
+      const gap = now - S.hb.lastSent;
+      S.hb.maxGapMs = Math.max(S.hb.maxGapMs, gap);
+      if (gap > 250) S.hb.longGaps.push(Math.round(gap));
+      if (S.hb.longGaps.length > 20) S.hb.longGaps.shift();
+    }
+    S.hb.lastSent = now;
+    S.hb.sent += 1;
+    S.fireSent = fire;
+    try {
+      ws.send(JSON.stringify({ type: "heartbeat", fire, id: "hb-" + S.hb.sent }));
+    } catch (_) { /* closing: onclose handles it */ }
+  }
+
+  function startHeartbeats() {
+    if (S.hb.timer === null) S.hb.timer = setInterval(() => sendHeartbeat(), HEARTBEAT_MS);
+  }
+
+  function onReply(msg) {
+    const id = String(msg.id ?? "");
+    if (id.startsWith("hb-")) {
+      if (!msg.ok) {
+        S.hb.refused += 1;
+        S.hb.lastError = msg.error || `HTTP ${msg.status}`;
+        // Refused fire (another client holds control, too many heartbeats): let go.
+        if (fireWanted()) releaseFire();
+      } else {
+        S.hb.lastError = null;
+      }
+    }
+  }
+
+  /** Whether this page may fire now: laser READY or EMITTING, and no one else in control. */
+  function fireAllowed() {
+    const t = S.tel;
+    return !!t && (t.laser === "ready" || t.laser === "emitting") && !watching() &&
+           S.wsState === "open" && pageVisible();
+  }
+
+  function setFire(source, on) {
+    if (on && !fireAllowed()) return;
+    const before = fireWanted();
+    S.fire[source] = on;
+    if (fireWanted() !== before) {
+      sendHeartbeat(!on); // at once, not at the next tick
+      renderFireButton();
+    }
+  }
+
+  function releaseFire() {
+    const before = fireWanted();
+    S.fire.pointer = false;
+    S.fire.key = false;
+    if (before) sendHeartbeat(true);
+    renderFireButton();
+  }
+
+  function watching() {
+    const c = S.tel && S.tel.control;
+    return !!(c && c.holder && c.holder !== S.clientId);
+  }
+
   function onTelemetry(msg) {
     if (S.tel && msg.t < S.tel.t - 0.5) S.hist = []; // console restarted
     S.tel = msg;
@@ -414,6 +531,10 @@
     if (S.visiting && msg.pending_goals === 0) S.visiting = null;
     if (S.active && msg.pending_goals === 0 && msg.servo !== "servoing") S.active = null;
     syncControls(msg);
+    // Standby (disarmed, a fault, presence lost) ends a press: firing again needs a new one.
+    if (msg.laser === "standby" && fireWanted()) releaseFire();
+    if (watching() && fireWanted()) releaseFire();
+    renderSafety(msg);
     if (S.active) updateButtons();
   }
 
@@ -447,8 +568,109 @@
         const s = document.createElement("span");
         s.className = "warning";
         s.textContent = "⚠ " + w;
+        s.title = w;
         return s;
       }));
+    }
+  }
+
+  function renderFireButton() {
+    const btn = $("btn-fire");
+    const allowed = fireAllowed();
+    if (btn.disabled === allowed) btn.disabled = !allowed;
+    btn.classList.toggle("pressed", fireWanted());
+  }
+
+  /** Laser indicator, fault banner, control (watching) banner, zone list: from telemetry. */
+  function renderSafety(t) {
+    const laser = t.laser || "unknown";
+    const ind = $("laser-indicator");
+    if (ind.dataset.state !== laser) ind.dataset.state = laser;
+    const stateText = LASER_TEXT[laser] || String(laser).toUpperCase();
+    if ($("laser-state").textContent !== stateText) $("laser-state").textContent = stateText;
+    let detail;
+    const cond = t.fire_conditions || {};
+    if (laser === "emitting") {
+      detail = "treatment laser ON";
+    } else if (laser === "ready") {
+      const unmet = Object.keys(cond).filter((k) => !cond[k]);
+      detail = unmet.length ? "waiting for: " + unmet.join(", ") : "all fire conditions met";
+    } else if (t.faults && t.faults.length) {
+      detail = "treatment laser off — reset the latched fault, then ARM";
+    } else {
+      detail = "treatment laser off — ARM to make it ready";
+    }
+    const det = $("laser-detail");
+    if (det.textContent !== detail) det.textContent = detail;
+
+    renderFireButton();
+
+    // Latched faults and stop.
+    const faults = t.fault_list || (t.faults || []).map((code) => ({ code, message: "" }));
+    const fkey = JSON.stringify(faults.map((f) => [f.code, f.message]));
+    if (fkey !== S.faultsKey) {
+      S.faultsKey = fkey;
+      const list = $("fault-list");
+      list.replaceChildren(...faults.map((f) => {
+        const li = document.createElement("li");
+        const code = document.createElement("code");
+        code.textContent = f.code;
+        li.append(code, document.createTextNode(f.message ? ": " + f.message : ""));
+        return li;
+      }));
+      $("fault-banner").hidden = faults.length === 0;
+      $("btn-recover").hidden = !faults.some((f) => f.code === "spot_lost");
+    }
+
+    // Control lease.
+    const holder = t.control && t.control.holder;
+    const watch = watching();
+    const wb = $("watch-banner");
+    if (wb.hidden === watch) wb.hidden = !watch;
+    if (watch && $("watch-holder").textContent !== holder) $("watch-holder").textContent = holder;
+
+    renderZoneList(t.zones || []);
+  }
+
+  function renderZoneList(zones) {
+    const key = JSON.stringify(zones.map((z) => [z.id, z.camera, z.points.length]));
+    if (key === S.zonesKey) return;
+    S.zonesKey = key;
+    const list = $("zone-list");
+    list.replaceChildren(...zones.map((z) => {
+      const li = document.createElement("li");
+      li.dataset.zoneId = String(z.id);
+      const label = document.createElement("span");
+      label.textContent = `Zone ${z.id} (${z.camera}, ${z.points.length} vertices)`;
+      const del = document.createElement("button");
+      del.type = "button";
+      del.textContent = "Delete";
+      del.title = `Delete no-fire zone ${z.id}`;
+      del.dataset.testid = "zone-delete";
+      del.addEventListener("click", () => command(`Delete zone ${z.id}`, "DELETE",
+                                                  `/api/zones/${z.id}`));
+      li.append(label, del);
+      return li;
+    }));
+    $("btn-zones-clear").disabled = zones.length === 0;
+    updateZoneInfo();
+  }
+
+  function updateZoneInfo() {
+    const info = $("zone-info");
+    const btn = $("btn-zone-draw");
+    btn.textContent = S.zoneMode ? "Cancel zone (Esc)" : "Draw no-fire zone";
+    btn.classList.toggle("drawing", S.zoneMode);
+    info.classList.toggle("drawing", S.zoneMode);
+    if (S.zoneMode) {
+      const n = S.zoneDraft ? S.zoneDraft.points.length : 0;
+      info.textContent = `Drawing a no-fire zone: ${n} vertex(es)` +
+        (S.zoneDraft ? ` in the ${S.zoneDraft.camera} image` : "") +
+        ". Click to add vertices; double-click or Enter closes it (3 or more), Esc cancels.";
+    } else {
+      const n = S.tel && S.tel.zones ? S.tel.zones.length : 0;
+      info.textContent = n ? `${n} zone(s): the laser does not fire there and targets are refused.`
+                           : "No zones.";
     }
   }
 
@@ -610,6 +832,8 @@
     btn.classList.remove("flash");
     void btn.offsetWidth; // restart the animation
     btn.classList.add("flash");
+    releaseFire();
+    cancelZone();
     clearLocal();
     try {
       await api("POST", "/api/stop");
@@ -624,6 +848,79 @@
 
   function round3(x) {
     return Math.round(x * 1000) / 1000;
+  }
+
+  async function arm() {
+    await command("ARM", "POST", "/api/laser/arm");
+  }
+
+  async function disarm() {
+    releaseFire();
+    try {
+      await api("POST", "/api/laser/disarm");
+    } catch (e) {
+      if (S.ws && S.ws.readyState === WebSocket.OPEN) {
+        S.ws.send(JSON.stringify({ type: "disarm", id: "disarm-" + Date.now() }));
+      }
+      showError("DISARM: " + e.message);
+    }
+  }
+
+  async function resetFaults() {
+    const r = await command("RESET", "POST", "/api/stop/reset");
+    if (r) { $("last-error").hidden = true; S.lastError = null; }
+  }
+
+  // -- no-fire zones ------------------------------------------------------------------------------
+
+  function startZone() {
+    S.zoneMode = true;
+    S.zoneDraft = null;
+    S.drawing = null;
+    S.clickPath = null;
+    S.targetList = null;
+    updateButtons();
+    updateZoneInfo();
+  }
+
+  function cancelZone() {
+    S.zoneMode = false;
+    S.zoneDraft = null;
+    updateZoneInfo();
+  }
+
+  function addZoneVertex(cam, p) {
+    const q = clampToImage(cam, p);
+    if (!S.zoneDraft || S.zoneDraft.camera !== cam) S.zoneDraft = { camera: cam, points: [] };
+    const pts = S.zoneDraft.points;
+    const last = pts[pts.length - 1];
+    // The clicks of a double-click land on the same pixel: one vertex.
+    if (!last || Math.hypot(q[0] - last[0], q[1] - last[1]) >= ZONE_MIN_VERTEX_PX) pts.push(q);
+    updateZoneInfo();
+  }
+
+  async function closeZone() {
+    const d = S.zoneDraft;
+    if (!S.zoneMode || S.zoneClosing) return; // one POST per polygon
+    if (!d || d.points.length < 3) {
+      showError("No-fire zone: a zone needs at least 3 vertices (" +
+                (d ? d.points.length : 0) + " so far)");
+      return;
+    }
+    const body = { camera: d.camera, points: d.points.map((q) => [round3(q[0]), round3(q[1])]) };
+    S.zoneClosing = true;
+    let r;
+    try {
+      r = await command("No-fire zone", "POST", "/api/zones", body);
+    } finally {
+      S.zoneClosing = false;
+    }
+    if (r) {
+      cancelZone();
+    } else {
+      S.zoneDraft = null; // refused (self-crossing, ...): draw it again
+      updateZoneInfo();
+    }
   }
 
   // -- pointer interaction -------------------------------------------------------------------
@@ -645,6 +942,10 @@
 
   function onClick(cam, p, shift) {
     if (!inImage(cam, p)) return;
+    if (S.zoneMode) {
+      addZoneVertex(cam, p);
+      return;
+    }
     const correct = shift || S.correct;
     if (correct) {
       setTarget(cam, p, true);
@@ -683,7 +984,8 @@
       readout.textContent = S.cursor ? `u ${p.u.toFixed(1)}  v ${p.v.toFixed(1)}` : "";
       const d = S.drawing;
       if (!d || d.pointerId !== e.pointerId || d.camera !== cam) return;
-      if (!d.dragging && Math.hypot(p.u - d.start.u, p.v - d.start.v) > DRAG_THRESHOLD_PX) {
+      if (!d.dragging && !S.zoneMode &&
+          Math.hypot(p.u - d.start.u, p.v - d.start.v) > DRAG_THRESHOLD_PX) {
         d.dragging = true;
       }
       if (d.dragging) {
@@ -710,6 +1012,11 @@
     });
 
     canvas.addEventListener("pointercancel", () => { S.drawing = null; });
+    canvas.addEventListener("dblclick", (e) => {
+      if (!S.zoneMode) return;
+      e.preventDefault();
+      closeZone();
+    });
     canvas.addEventListener("pointerenter", () => panes[cam].pane.classList.add("active"));
     canvas.addEventListener("pointerleave", () => {
       panes[cam].pane.classList.remove("active");
@@ -722,6 +1029,31 @@
   // -- controls wiring --------------------------------------------------------------------------
 
   $("btn-estop").addEventListener("click", emergencyStop);
+  $("btn-arm").addEventListener("click", arm);
+  $("btn-disarm").addEventListener("click", disarm);
+  $("btn-reset").addEventListener("click", resetFaults);
+  $("btn-recover").addEventListener("click", () => command("Recover mirror", "POST", "/api/mirror/recover"));
+  $("btn-zone-draw").addEventListener("click", () => (S.zoneMode ? cancelZone() : startZone()));
+  $("btn-zones-clear").addEventListener("click", () => command("Delete all zones", "DELETE", "/api/zones"));
+
+  // Hold to fire: pressed only while the pointer is down on the button.
+  const fireBtn = $("btn-fire");
+  fireBtn.addEventListener("pointerdown", (e) => {
+    if (e.pointerType === "mouse" && e.button !== 0) return;
+    e.preventDefault(); // no focus, no text selection, no emulated mouse events
+    setFire("pointer", true);
+  });
+  for (const type of ["pointerup", "pointerleave", "pointercancel", "lostpointercapture"]) {
+    fireBtn.addEventListener(type, () => setFire("pointer", false));
+  }
+  fireBtn.addEventListener("contextmenu", (e) => e.preventDefault()); // touch long-press
+  window.addEventListener("pointerup", () => setFire("pointer", false));
+  window.addEventListener("blur", releaseFire);
+  document.addEventListener("visibilitychange", () => {
+    if (!pageVisible()) releaseFire(); // sends fire=false, then heartbeats pause
+    else sendHeartbeat();
+  });
+  window.addEventListener("pagehide", releaseFire);
   $("btn-start").addEventListener("click", () => command("Start servo", "POST", "/api/servo/start"));
   $("btn-stop-servo").addEventListener("click", () => command("Stop servo", "POST", "/api/servo/stop"));
   $("btn-undo").addEventListener("click", undo);
@@ -793,6 +1125,17 @@
   }
 
   document.addEventListener("keydown", (e) => {
+    if (e.code === "KeyF" && !e.ctrlKey && !e.metaKey && !e.altKey &&
+        !typing(document.activeElement)) {
+      e.preventDefault();
+      if (!e.repeat) setFire("key", true);
+      return;
+    }
+    if (e.key === "Enter" && S.zoneMode && !typing(document.activeElement)) {
+      e.preventDefault();
+      closeZone();
+      return;
+    }
     if (e.code === "Space" && !typing(document.activeElement)) {
       e.preventDefault();
       if (!e.repeat) emergencyStop();
@@ -803,10 +1146,12 @@
       S.drawing = null;
       S.clickPath = null;
       S.targetList = null;
+      cancelZone();
       updateButtons();
     }
   });
   document.addEventListener("keyup", (e) => {
+    if (e.code === "KeyF") setFire("key", false);
     if (e.code === "Space" && !typing(document.activeElement)) e.preventDefault();
   });
 
@@ -886,6 +1231,76 @@
     ctx.restore();
   }
 
+  let hatchPattern = null;
+  function zoneHatch(ctx) {
+    if (!hatchPattern) {
+      const c = document.createElement("canvas");
+      c.width = 10; c.height = 10;
+      const g = c.getContext("2d");
+      g.strokeStyle = COLORS.zoneHatch;
+      g.lineWidth = 2;
+      g.beginPath();
+      g.moveTo(-2, 12); g.lineTo(12, -2);
+      g.moveTo(-2, 2); g.lineTo(2, -2);
+      g.moveTo(8, 12); g.lineTo(12, 8);
+      g.stroke();
+      hatchPattern = ctx.createPattern(c, "repeat");
+    }
+    return hatchPattern;
+  }
+
+  function tracePolygon(ctx, pts) {
+    ctx.beginPath();
+    pts.forEach((q, i) => {
+      const [x, y] = px(q);
+      if (i) ctx.lineTo(x, y); else ctx.moveTo(x, y);
+    });
+    ctx.closePath();
+  }
+
+  function drawZone(ctx, zone) {
+    const pts = zone.points;
+    if (!pts || pts.length < 3) return;
+    ctx.save();
+    tracePolygon(ctx, pts);
+    ctx.fillStyle = COLORS.zoneFill;
+    ctx.fill();
+    ctx.fillStyle = zoneHatch(ctx);
+    ctx.fill();
+    ctx.strokeStyle = COLORS.zone;
+    ctx.lineWidth = 2;
+    ctx.stroke();
+    // Label at the top-most vertex.
+    let top = pts[0];
+    for (const q of pts) if (q[1] < top[1]) top = q;
+    const [x, y] = px(top);
+    ctx.font = "bold 13px system-ui, sans-serif";
+    ctx.textAlign = "center";
+    ctx.lineWidth = 3;
+    ctx.strokeStyle = "rgba(0,0,0,0.8)";
+    ctx.fillStyle = "#ff8080";
+    const label = `no-fire ${zone.id}`;
+    ctx.strokeText(label, x, y - 6);
+    ctx.fillText(label, x, y - 6);
+    ctx.restore();
+  }
+
+  function drawZoneDraft(ctx, cam) {
+    const d = S.zoneDraft;
+    if (!S.zoneMode || !d || d.camera !== cam || !d.points.length) return;
+    const pts = d.points.slice();
+    if (S.cursor && S.cursor.camera === cam) pts.push([S.cursor.u, S.cursor.v]);
+    if (pts.length >= 3) {
+      ctx.save();
+      tracePolygon(ctx, pts);
+      ctx.fillStyle = COLORS.zoneFill;
+      ctx.fill();
+      ctx.restore();
+    }
+    strokePolyline(ctx, pts.concat([pts[0]]), COLORS.zone, 2, [6, 4]);
+    d.points.forEach((q, i) => drawDot(ctx, q[0], q[1], COLORS.zone, i + 1));
+  }
+
   function drawPane(cam) {
     const { canvas, ctx } = panes[cam];
     const size = S.size[cam];
@@ -900,6 +1315,10 @@
       const seg = clipLine(l, size.width, size.height);
       if (seg) strokePolyline(ctx, seg, COLORS.epipolar, 1.5, [8, 5]);
     }
+
+    // No-fire zones of this camera, and the one being drawn.
+    if (t && t.zones) for (const z of t.zones) if (z.camera === cam) drawZone(ctx, z);
+    drawZoneDraft(ctx, cam);
 
     // Path being followed, preview, drafts.
     if (S.active && S.active.paths && S.active.paths[cam]) {
@@ -1072,6 +1491,7 @@
   function frame() {
     try {
       renderStatus();
+      renderFireButton();
       for (const cam of camerasOfMode()) drawPane(cam);
       drawPlots();
     } catch (e) {
@@ -1101,10 +1521,26 @@
         active: S.active, clickPath: S.clickPath, targetList: S.targetList,
         lastError: S.lastError, authProblem: S.authProblem,
         telemetry: S.tel, historyLength: S.hist.length,
+        clientId: S.clientId,
+        laser: S.tel ? S.tel.laser : null,
+        control: S.tel ? S.tel.control : null,
+        watching: watching(),
+        fire: fireWanted(), fireSent: S.fireSent,
+        heartbeats: { sent: S.hb.sent, refused: S.hb.refused, lastError: S.hb.lastError,
+                      maxGapMs: S.hb.maxGapMs, longGaps: S.hb.longGaps.slice() },
+        zoneMode: S.zoneMode, zoneDraft: S.zoneDraft,
       };
+    },
+    /** Forget the heartbeat gaps seen so far (tests measure a window). */
+    resetHeartbeatStats() {
+      S.hb.maxGapMs = 0;
+      S.hb.longGaps = [];
+      S.hb.lastSent = 0;
     },
   };
 
   updateButtons();
+  updateZoneInfo();
+  startHeartbeats();
   boot();
 })();

@@ -115,6 +115,55 @@ def test_laser_state_styles_beam(view: BenchView) -> None:
     assert colour[1] > colour[0]  # back to a green aiming beam
 
 
+def test_laser_state_label_beam_and_spot_per_state(view: BenchView) -> None:
+    """Each laser state has its own beam colour/thickness, spot colour and labels; the
+    default (an old caller passing no ``laser``) is the standby aiming beam."""
+    seen = {}
+    for laser in ("ready", "emitting", "standby", "emitting", "ready"):
+        view.update(mirror_rad=np.array([0.01, -0.01]), laser=laser)
+        colour = tuple(int(c) for c in np.asarray(view.beam.colors).reshape(-1)[:3])
+        seen.setdefault(laser, (colour, view.beam.thickness))
+        assert seen[laser] == (colour, view.beam.thickness), "the same state, the same style"
+        assert view.laser_label.text == f"laser: {laser}"
+        assert tuple(int(c) for c in np.asarray(view.spot.color).reshape(-1)[:3]) == colour
+    (r_c, r_t), (e_c, e_t), (s_c, s_t) = seen["ready"], seen["emitting"], seen["standby"]
+    # Aiming beam: green; treatment beam: red and thicker than either aiming style.
+    assert r_c[1] > r_c[0] and s_c[1] > s_c[0]
+    assert e_c[0] > 200 and e_c[0] > 3 * e_c[1]
+    assert e_t > r_t and e_t > s_t
+    view.update(mirror_rad=np.array([0.01, -0.01]), laser="emitting")
+    assert "EMITTING" in view.laser_md.content
+    view.update(mirror_rad=np.array([0.01, -0.01]))  # no laser keyword: standby
+    assert view.laser_label.text == "laser: standby"
+    assert tuple(int(c) for c in np.asarray(view.beam.colors).reshape(-1)[:3]) == s_c
+    assert view.beam.thickness == s_t
+
+
+def test_view_publisher_passes_the_laser_state(frames: dict[str, np.ndarray]) -> None:
+    """app.__main__.ViewPublisher feeds the live laser state (``tel.laser``) to the view."""
+    from app.__main__ import ViewPublisher
+
+    calls: list[dict] = []
+    got = threading.Event()
+
+    class FakeView:
+        def update(self, **kwargs: object) -> None:
+            calls.append(kwargs)
+            got.set()
+
+    tel = SimpleNamespace(mirror_rad=(0.01, 0.02), spots={"left": (1.0, 2.0)},
+                          laser="emitting")
+    console = SimpleNamespace(last_telemetry=lambda: tel, latest_frames=lambda: frames)
+    pub = ViewPublisher(console, FakeView())  # type: ignore[arg-type]
+    pub.start()
+    try:
+        assert got.wait(5.0), "the publisher never called view.update"
+    finally:
+        pub.stop()
+    assert calls[0]["laser"] == "emitting"
+    np.testing.assert_allclose(calls[0]["mirror_rad"], [0.01, 0.02])
+
+
 def test_virtual_scene_checkbox(view: BenchView, rig: Rig) -> None:
     q = np.array([0.02, 0.01])
     view.update(mirror_rad=q)

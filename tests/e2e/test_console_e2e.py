@@ -15,7 +15,14 @@ import time
 
 import pytest
 
-from .conftest import ApiError, ConsoleServer, wait_ready
+from .conftest import (
+    ApiError,
+    ConsoleServer,
+    page_client,
+    retry_on_loop_overrun,
+    stub_viser,
+    wait_ready,
+)
 
 pytestmark = pytest.mark.e2e
 
@@ -127,6 +134,7 @@ def frame_signature(page, camera: str) -> list[int]:
 
 # -- 1. page loads ------------------------------------------------------------------------------
 
+@retry_on_loop_overrun
 def test_page_loads(page, server: ConsoleServer, page_errors):
     assert page.title() == "Laser Servo Console"
     for cam in ("left", "right"):
@@ -153,6 +161,7 @@ def test_page_loads(page, server: ConsoleServer, page_errors):
 
 # -- 2. live images -----------------------------------------------------------------------------
 
+@retry_on_loop_overrun
 def test_live_images(page, server: ConsoleServer):
     for cam in ("left", "right"):
         page.wait_for_function(
@@ -166,7 +175,9 @@ def test_live_images(page, server: ConsoleServer):
                            timeout=10_000)
     # The pictures change: move the spot and watch both images.
     before = {cam: frame_signature(page, cam) for cam in ("left", "right")}
-    server.post("/api/target", {"camera": "left", "u": 360.0, "v": 260.0})
+    # The page holds the control lease (it heartbeats): the harness acts as the page.
+    server.post("/api/target", {"camera": "left", "u": 360.0, "v": 260.0},
+                client=page_client(page))
 
     def changed(cam):
         now = frame_signature(page, cam)
@@ -203,6 +214,7 @@ def test_client_to_image_mapping(page):
 
 # -- 3. click = desired spot ----------------------------------------------------------------------
 
+@retry_on_loop_overrun
 def test_click_sets_target_and_spot_reaches_it(page, server: ConsoleServer):
     geom = pane_geometry(page, "left")
     x, y = image_to_client(geom, *TARGET_UV)
@@ -231,21 +243,23 @@ def test_click_sets_target_and_spot_reaches_it(page, server: ConsoleServer):
 
 # -- 4. drawn path: preview, follow --------------------------------------------------------------
 
-def _choose_path(server: ConsoleServer, speed: float) -> tuple[list, dict]:
+def _choose_path(server: ConsoleServer, speed: float, client: str) -> tuple[list, dict]:
     reasons = []
     for pts in L_PATHS:
         try:
             res = server.post("/api/path", {"camera": "left", "points": [list(p) for p in pts],
-                                            "speed_px_s": speed, "preview": True})
+                                            "speed_px_s": speed, "preview": True},
+                              client=client)
             return pts, res
         except ApiError as exc:
             reasons.append(f"{pts}: {exc.detail}")
     pytest.fail("no candidate L path accepted by the console:\n" + "\n".join(reasons))
 
 
+@retry_on_loop_overrun
 def test_drawn_path_previewed_and_followed(page, server: ConsoleServer):
     speed = 100.0
-    pts, _ = _choose_path(server, speed)
+    pts, _ = _choose_path(server, speed, page_client(page))
     page.fill("#in-speed", str(speed))
     geom = pane_geometry(page, "left")
     c = [image_to_client(geom, *p) for p in pts]
@@ -330,9 +344,10 @@ def test_viser_iframe_connects(page, server: ConsoleServer):
 
 # -- 6. STOP -------------------------------------------------------------------------------------
 
+@retry_on_loop_overrun
 def test_stop_button_stops(page, server: ConsoleServer):
     server.post("/api/target", {"camera": "left", "u": STOP_TARGET_UV[0],
-                                "v": STOP_TARGET_UV[1]})
+                                "v": STOP_TARGET_UV[1]}, client=page_client(page))
     wait_until(lambda: (s := server.get("/api/state"))["pending_goals"] >= 1
                and s["servo"] != "idle", 5.0, what="the servo to run towards a goal")
     page.wait_for_function("document.getElementById('st-servo').dataset.state !== 'idle'")
@@ -340,11 +355,14 @@ def test_stop_button_stops(page, server: ConsoleServer):
 
     def stopped():
         s = server.get("/api/state")
-        return s if s["servo"] == "idle" and s["pending_goals"] == 0 else None
+        return s if s["servo"] == "stopped" and s["pending_goals"] == 0 else None
 
-    st = wait_until(stopped, 3.0, what="servo idle with no goals")
+    # The stop latches: servo "stopped", the "stop" fault, laser standby.
+    st = wait_until(stopped, 3.0, what="servo stopped with no goals")
     assert st["enabled"] is False
-    page.wait_for_function("document.getElementById('st-servo').dataset.state === 'idle'")
+    assert [f["code"] for f in st["faults"]] == ["stop"], st["faults"]
+    assert st["laser"] == "standby"
+    page.wait_for_function("document.getElementById('st-servo').dataset.state === 'stopped'")
     page.wait_for_function("document.getElementById('st-goals').textContent === '0'")
 
 
@@ -360,6 +378,7 @@ def test_refused_click_shows_reason(page, server: ConsoleServer):
     assert server.get("/api/state")["pending_goals"] == 0
 
 
+@retry_on_loop_overrun
 def test_target_list_and_undo(page, server: ConsoleServer):
     page.check('input[name="tool"][value="targets"]')
     geom = pane_geometry(page, "left")
@@ -370,8 +389,9 @@ def test_target_list_and_undo(page, server: ConsoleServer):
     page.wait_for_function("window.consoleDebug.state().targetList.points.length === 2")
     assert server.get("/api/state")["pending_goals"] == 0
     page.click("#btn-visit")
-    st = wait_until(lambda: (s := server.get("/api/state"))["pending_goals"] == 2 and s, 5.0,
-                    what="two queued targets")
+    # (pending_goals is the loop's live count, targets come from its last record)
+    st = wait_until(lambda: (s := server.get("/api/state"))["pending_goals"] == 2
+                    and s["targets"]["left"] is not None and s, 5.0, what="two queued targets")
     assert dist(uv(st["targets"]["left"]), LIST_TARGETS_UV[0]) < 1.0
     page.click("#btn-undo")  # nothing drawn: drops the last queued goal on the server
     wait_until(lambda: server.get("/api/state")["pending_goals"] == 1, 5.0,
@@ -394,7 +414,7 @@ def test_mono_mode_hides_right_pane(page, server: ConsoleServer):
             "document.querySelector('[data-camera=\"right\"]').hidden === false")
         wait_ready(page)
     finally:
-        server.patch("/api/config", {"mode": "stereo"})
+        server.patch("/api/config", {"mode": "stereo"}, client=page_client(page))
 
 
 @pytest.mark.no_autoload
@@ -450,6 +470,7 @@ def test_cursor_epipolar_line_in_other_image(page, server: ConsoleServer):
     assert sum(1 for x in alpha if x > 0) / len(alpha) < 0.1
 
 
+@retry_on_loop_overrun
 def test_shift_click_corrects_the_match(page, server: ConsoleServer):
     geom_l, geom_r = pane_geometry(page, "left"), pane_geometry(page, "right")
     with page.expect_response("**/api/target") as first:
@@ -467,6 +488,401 @@ def test_shift_click_corrects_the_match(page, server: ConsoleServer):
     assert dist((right["u"], right["v"]), corrected) < 1.0
     left = res.json()["targets"]["left"]
     assert dist((left["u"], left["v"]), TARGET_UV) < 1.0, "the lead target must not move"
+
+
+# -- 7. treatment laser: indicator, arm, hold to fire, release, disarm ---------------------------
+
+RELEASE_S = 0.5  # releasing the fire button / closing the page: emission ends within this
+
+
+def indicator(page) -> dict:
+    """The emission indicator's state attribute and its text."""
+    return page.evaluate(
+        """() => {
+            const el = document.querySelector('[data-testid="laser-indicator"]');
+            return {state: el.dataset.state, text: el.innerText};
+        }""")
+
+
+def wait_indicator(page, state: str, timeout_ms: int = 5_000) -> None:
+    page.wait_for_function(
+        "(s) => document.querySelector('[data-testid=\"laser-indicator\"]').dataset.state === s",
+        arg=state, timeout=timeout_ms)
+
+
+def wait_laser(server: ConsoleServer, state: str, timeout_s: float) -> float:
+    """Poll /api/state until the laser is in ``state``; returns the seconds it took."""
+    t0 = time.monotonic()
+    seen: list[str] = []
+
+    def reached() -> bool:
+        st = server.get("/api/state")
+        seen.append(st["laser"])
+        return st["laser"] == state
+
+    try:
+        wait_until(reached, timeout_s, interval_s=0.04, what=f"laser {state!r} in /api/state")
+    except AssertionError as exc:
+        st = server.get("/api/state")
+        raise AssertionError(f"{exc}; laser seen {seen}, then {st['laser']}; faults "
+                             f"{st['faults']}, warnings {st['warnings']}") from None
+    return time.monotonic() - t0
+
+
+def click_image(page, camera: str, u: float, v: float) -> None:
+    """Click image pixel (u, v), with the pane's geometry measured just before (banners
+    appearing above the panes move them), the page scrolled to the top (where the sticky
+    laser bar covers none of the images)."""
+    page.evaluate("window.scrollTo(0, 0)")
+    page.mouse.click(*image_to_client(pane_geometry(page, camera), u, v))
+
+
+def converge_on_target(page, server: ConsoleServer, target=TARGET_UV) -> dict:
+    """Click the target in the left image and wait until the servo converged on it."""
+    click_image(page, "left", *target)
+
+    def converged():
+        s = server.get("/api/state")
+        return s if (s["servo"] == "converged" and s["error_px"] is not None
+                     and s["error_px"] < 0.5) else None
+
+    try:
+        return wait_until(converged, 12.0, interval_s=0.1, what="servo converged on the target")
+    except AssertionError as exc:
+        raise AssertionError(str(exc) + spot_lost_note(server)) from None
+
+
+def press_fire_button(page) -> None:
+    """Move the mouse onto the HOLD TO FIRE button and press (and hold) it."""
+    box = page.get_by_test_id("fire-button").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+
+
+@retry_on_loop_overrun
+def test_arm_hold_to_fire_release_disarm(page, server: ConsoleServer, artifacts_dir):
+    ind = page.get_by_test_id("laser-indicator")
+    fire = page.get_by_test_id("fire-button")
+    assert ind.is_visible()
+    box = ind.bounding_box()
+    assert box["height"] >= 40 and box["y"] < 150, f"indicator not big and at the top: {box}"
+    got = indicator(page)
+    assert got["state"] == "standby" and "STANDBY" in got["text"], got
+    assert fire.is_disabled(), "no firing in standby"
+
+    page.get_by_test_id("arm-button").click()
+    wait_indicator(page, "ready")
+    assert server.get("/api/state")["laser"] == "ready"
+    assert "READY" in ind.inner_text()
+    assert fire.is_enabled()
+    # Nothing to aim at yet: the unmet conditions are listed.
+    page.wait_for_function(
+        "document.getElementById('laser-indicator').innerText.includes('on_target')")
+    text = ind.inner_text()
+    assert "waiting for:" in text and "presence" in text and "on_target" in text, text
+
+    st = converge_on_target(page, server)
+    assert st["laser"] == "ready", "converged but nobody holds the fire button: ready only"
+    assert st["fire_conditions"] == {"armed": True, "presence": False, "tracked": True,
+                                     "on_target": True, "outside_zones": True,
+                                     "no_fault": True}, st["fire_conditions"]
+    page.wait_for_function(
+        """() => { const t = document.getElementById('laser-indicator').innerText;
+                   return t.includes('waiting for: presence') && !t.includes('on_target'); }""")
+
+    # Hold to fire.
+    page.evaluate("window.consoleDebug.resetHeartbeatStats()")
+    press_fire_button(page)
+    wait_indicator(page, "emitting", timeout_ms=3_000)
+    wait_laser(server, "emitting", 2.0)
+    assert "EMITTING" in ind.inner_text()
+    assert page.evaluate("getComputedStyle(document.getElementById('laser-indicator'), "
+                         "'::after').animationName") == "emit-pulse", \
+        "the indicator pulses when emitting"
+    # Held for 1.2 s: the 100 ms heartbeats keep presence up, emission does not flicker.
+    states = []
+    t_end = time.monotonic() + 1.2
+    while time.monotonic() < t_end:
+        states.append(server.get("/api/state")["laser"])
+        time.sleep(0.06)
+    assert set(states) == {"emitting"}, f"emission interrupted while held: {states}"
+    page.screenshot(path=str(artifacts_dir / "test_arm_hold_to_fire_emitting.png"),
+                    full_page=True)
+    hb = page.evaluate("window.consoleDebug.state().heartbeats")
+    assert hb["maxGapMs"] < 300, f"heartbeat gap {hb['maxGapMs']:.0f} ms (timeout 300 ms)"
+
+    # Release: back to READY within 0.5 s.
+    page.mouse.up()
+    dt = wait_laser(server, "ready", RELEASE_S)
+    print(f"release -> ready in {dt * 1e3:.0f} ms; max heartbeat gap {hb['maxGapMs']:.0f} ms "
+          f"over {len(states)} samples")
+    wait_indicator(page, "ready")
+    assert page.evaluate("window.consoleDebug.state().fireSent") is False
+
+    page.get_by_test_id("disarm-button").click()
+    wait_indicator(page, "standby")
+    assert server.get("/api/state")["laser"] == "standby"
+    assert "STANDBY" in ind.inner_text()
+    page.wait_for_function(
+        "document.querySelector('[data-testid=\"fire-button\"]').disabled === true")
+
+
+@retry_on_loop_overrun
+def test_closing_the_page_while_emitting_drops_to_standby(page, server: ConsoleServer,
+                                                          artifacts_dir):
+    page.get_by_test_id("arm-button").click()
+    wait_indicator(page, "ready")
+    converge_on_target(page, server)
+    press_fire_button(page)
+    wait_laser(server, "emitting", 3.0)
+    wait_indicator(page, "emitting")
+    page.screenshot(path=str(artifacts_dir / "test_closing_the_page_while_emitting.png"),
+                    full_page=True)
+    holder = page_client(page)
+    assert server.get("/api/state")["control"]["holder"] == holder
+
+    t0 = time.monotonic()
+    page.close()  # still holding the button
+    wait_until(lambda: server.get("/api/state")["laser"] == "standby", RELEASE_S,
+               interval_s=0.04, what="laser standby after the page closed")
+    dt = time.monotonic() - t0
+    print(f"page closed while emitting -> standby in {dt * 1e3:.0f} ms")
+    assert dt < RELEASE_S
+    # The lease went with the page, and the motion started under its presence stopped.
+    st = wait_until(lambda: (s := server.get("/api/state"))["control"]["holder"] is None
+                    and not s["enabled"] and s, 2.0, what="lease released and servo stopped")
+    assert st["laser"] == "standby" and st["pending_goals"] == 0
+
+
+@retry_on_loop_overrun
+def test_fire_key_and_sliding_off_the_button(page, server: ConsoleServer):
+    """The F key held down fires as the button does; sliding the pointer off the button
+    (still pressed) stops firing, as releasing does."""
+    page.get_by_test_id("arm-button").click()
+    wait_indicator(page, "ready")
+    converge_on_target(page, server)
+    page.keyboard.down("f")
+    wait_laser(server, "emitting", 2.0)
+    wait_indicator(page, "emitting")
+    page.keyboard.up("f")
+    wait_laser(server, "ready", RELEASE_S)
+
+    press_fire_button(page)
+    wait_laser(server, "emitting", 2.0)
+    box = page.get_by_test_id("fire-button").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] + 60, steps=3)
+    wait_laser(server, "ready", RELEASE_S)
+    page.mouse.up()
+    assert page.evaluate("window.consoleDebug.state().fire") is False
+
+
+@retry_on_loop_overrun
+def test_hidden_page_stops_firing_and_presence(page, server: ConsoleServer):
+    """Hiding the page (another tab, minimised) sends fire=false at once and then no more
+    heartbeats: the laser stops emitting, and 300 ms later presence lapses (standby, the
+    servo stops)."""
+    page.get_by_test_id("arm-button").click()
+    wait_indicator(page, "ready")
+    converge_on_target(page, server)
+    page.keyboard.down("f")
+    wait_laser(server, "emitting", 3.0)
+    t0 = time.monotonic()
+    page.evaluate("""() => {
+        Object.defineProperty(document, 'visibilityState', {value: 'hidden',
+                                                            configurable: true});
+        document.dispatchEvent(new Event('visibilitychange'));
+    }""")
+    wait_until(lambda: server.get("/api/state")["laser"] != "emitting", RELEASE_S,
+               interval_s=0.04, what="emission to stop when the page is hidden")
+    st = wait_until(lambda: (s := server.get("/api/state"))["laser"] == "standby"
+                    and not s["enabled"] and s, 2.0, what="presence lost: standby, servo off")
+    print(f"hidden page: standby and servo stopped after {time.monotonic() - t0:.2f} s")
+    assert st["pending_goals"] == 0
+    sent = page.evaluate("window.consoleDebug.state().heartbeats.sent")
+    page.wait_for_timeout(400)
+    assert page.evaluate("window.consoleDebug.state().heartbeats.sent") == sent, \
+        "no heartbeats while the page is hidden"
+    page.keyboard.up("f")
+    page.evaluate("""() => {
+        Object.defineProperty(document, 'visibilityState', {value: 'visible',
+                                                            configurable: true});
+        document.dispatchEvent(new Event('visibilitychange'));
+    }""")
+    page.wait_for_function(
+        "(n) => window.consoleDebug.state().heartbeats.sent > n + 2", arg=sent)
+
+
+# -- 8. no-fire zones ---------------------------------------------------------------------------
+
+def _overlay_rgba(page, camera: str, points) -> list[list[int]]:
+    """RGBA of the overlay canvas at image pixels (u, v)."""
+    return page.evaluate(
+        """([cam, pts]) => {
+            const c = document.querySelector(`[data-camera="${cam}"] canvas`);
+            const ctx = c.getContext('2d');
+            return pts.map(([u, v]) => Array.from(
+                ctx.getImageData(Math.round(u + 0.5), Math.round(v + 0.5), 1, 1).data));
+        }""",
+        [camera, [list(p) for p in points]],
+    )
+
+
+@retry_on_loop_overrun
+def test_draw_no_fire_zone_refuses_target_inside(page, server: ConsoleServer, artifacts_dir):
+    u0, v0 = TARGET_UV
+    draw = page.get_by_test_id("zone-draw-button")
+
+    # Escape cancels a zone being drawn: nothing is sent.
+    draw.click()
+    click_image(page, "left", u0 - 80, v0 - 60)
+    click_image(page, "left", u0 - 40, v0 - 60)
+    page.wait_for_function("window.consoleDebug.state().zoneDraft?.points.length === 2")
+    page.keyboard.press("Escape")
+    page.wait_for_function("window.consoleDebug.state().zoneMode === false")
+    assert server.get("/api/zones")["zones"] == []
+
+    # Four vertices around the target, then a double-click closes the polygon.
+    verts = [(u0 - 30, v0 - 25), (u0 + 30, v0 - 25), (u0 + 30, v0 + 25), (u0 - 30, v0 + 25)]
+    draw.click()
+    for vx in verts:
+        click_image(page, "left", *vx)
+    page.wait_for_function("window.consoleDebug.state().zoneDraft?.points.length === 4")
+    page.mouse.dblclick(*image_to_client(pane_geometry(page, "left"), *verts[-1]))
+    zones = wait_until(lambda: server.get("/api/zones")["zones"], 5.0, what="the zone posted")
+    assert len(zones) == 1, zones
+    zone = zones[0]
+    assert zone["camera"] == "left"
+    assert len(zone["points"]) == 4, zone["points"]
+    for got, want in zip(zone["points"], verts, strict=True):
+        assert dist(got, want) < 1.0, (got, want)
+    page.wait_for_function("window.consoleDebug.state().zoneMode === false")
+
+    # Listed, and drawn on the left overlay as a red translucent polygon.
+    item = page.locator(f'#zone-list li[data-zone-id="{zone["id"]}"]')
+    item.wait_for(state="visible")
+    assert f"Zone {zone['id']}" in item.inner_text()
+    inside = [(u0 - 22, v0 - 17), (u0 + 22, v0 - 17), (u0 + 22, v0 + 17), (u0 - 22, v0 + 17)]
+    page.wait_for_timeout(200)  # a few animation frames
+    for rgba in _overlay_rgba(page, "left", inside):
+        r, g, b, a = rgba
+        assert 0 < a < 255 and r > g and r > b, f"not a red translucent fill: {rgba}"
+    assert all(px[3] == 0 for px in _overlay_rgba(page, "right", inside)), \
+        "a left-image zone is not drawn on the right image"
+    page.screenshot(path=str(artifacts_dir / "test_draw_no_fire_zone_drawn.png"), full_page=True)
+
+    # A target inside the zone is refused with the server's message; no target is set.
+    with page.expect_response("**/api/target") as resp:
+        click_image(page, "left", u0, v0)
+    assert resp.value.status == 409
+    err = page.locator("#last-error")
+    err.wait_for(state="visible")
+    assert f"no-fire zone {zone['id']}" in err.inner_text(), err.inner_text()
+    st = server.get("/api/state")
+    assert st["pending_goals"] == 0 and st["targets"]["left"] is None, st
+
+    # Deleted from the list.
+    item.get_by_role("button", name="Delete").click()
+    wait_until(lambda: server.get("/api/zones")["zones"] == [], 5.0, what="the zone deleted")
+    page.wait_for_function("document.querySelectorAll('#zone-list li').length === 0")
+
+
+# -- 9. latching STOP and RESET -------------------------------------------------------------------
+
+@retry_on_loop_overrun
+def test_stop_latches_until_reset(page, server: ConsoleServer):
+    page.click("#btn-estop")
+    banner = page.get_by_test_id("fault-banner")
+    banner.wait_for(state="visible")
+    assert "stop" in banner.inner_text() and "stop requested" in banner.inner_text()
+    assert page.get_by_test_id("recover-button").is_hidden(), "no spot_lost: no recovery"
+    st = server.get("/api/state")
+    assert st["servo"] == "stopped" and [f["code"] for f in st["faults"]] == ["stop"], st
+
+    # Latched: a click target is refused with the server's message ...
+    with page.expect_response("**/api/target") as resp:
+        click_image(page, "left", *TARGET_UV)
+    assert resp.value.status == 409
+    err = page.locator("#last-error")
+    err.wait_for(state="visible")
+    text = err.inner_text()
+    assert "stop" in text and "reset" in text, text
+    st = server.get("/api/state")
+    assert st["pending_goals"] == 0 and st["targets"]["left"] is None
+    # ... and so is arming.
+    page.get_by_test_id("arm-button").click()
+    page.wait_for_function(
+        "document.getElementById('last-error-text').textContent.includes('cannot arm')")
+    assert server.get("/api/state")["laser"] == "standby"
+
+    page.get_by_test_id("reset-button").click()
+    banner.wait_for(state="hidden")
+    st = server.get("/api/state")
+    assert st["faults"] == [] and st["servo"] == "idle", st
+    # Targets are accepted again.
+    click_image(page, "left", *TARGET_UV)
+    st = wait_until(lambda: (s := server.get("/api/state"))["targets"]["left"] and s, 5.0,
+                    what="the target set after RESET")
+    assert dist(uv(st["targets"]["left"]), TARGET_UV) < 1.0
+
+
+# -- 10. the control lease: a second page watches ----------------------------------------------
+
+@retry_on_loop_overrun
+def test_second_page_watches_and_is_refused(page, server: ConsoleServer, browser,
+                                            artifacts_dir):
+    first = page_client(page)
+    assert first.startswith("page-") and len(first) == 13, first
+    assert server.get("/api/state")["control"]["holder"] == first
+    page.evaluate("window.consoleDebug.resetHeartbeatStats()")
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    try:
+        second = context.new_page()
+        second.set_default_timeout(15_000)
+        stub_viser(second, server)
+        second.goto(server.page_url)
+        wait_ready(second)
+        second_id = page_client(second)
+        assert second_id.startswith("page-") and second_id != first
+        # Both pages heartbeat; the first one keeps the lease unless its heartbeats paused
+        # for 300 ms while the second one loaded (a starved machine): then the second one
+        # took it over, and the roles below swap.
+        gap = page.evaluate("window.consoleDebug.state().heartbeats.maxGapMs")
+        holder = server.get("/api/state")["control"]["holder"]
+        assert holder in (first, second_id), holder
+        if holder == first:
+            holder_page, watcher = page, second
+        else:
+            print(f"the second page took control over (first page's largest heartbeat gap "
+                  f"{gap:.0f} ms while it loaded)")
+            holder_page, watcher = second, page
+        banner = watcher.get_by_test_id("watch-banner")
+        banner.wait_for(state="visible")
+        assert "Watching" in banner.inner_text() and holder in banner.inner_text()
+        holder_page.wait_for_function("document.getElementById('watch-banner').hidden")
+        assert watcher.get_by_test_id("fire-button").is_disabled()
+
+        # The watcher's target click is refused with the server's message naming the holder.
+        with watcher.expect_response("**/api/target") as resp:
+            click_image(watcher, "left", *TARGET_UV)
+        assert resp.value.status == 409
+        err = watcher.locator("#last-error")
+        err.wait_for(state="visible")
+        assert f"control is held by '{holder}'" in err.inner_text(), err.inner_text()
+        st = server.get("/api/state")
+        assert st["pending_goals"] == 0 and st["targets"]["left"] is None
+        hb = watcher.evaluate("window.consoleDebug.state().heartbeats")
+        assert hb["refused"] > 0 and holder in (hb["lastError"] or ""), hb
+
+        # STOP is never blocked by the lease.
+        watcher.click("#btn-estop")
+        wait_until(lambda: "stop" in [f["code"] for f in server.get("/api/state")["faults"]],
+                   3.0, what="the watcher's STOP latched")
+        for pg in (page, second):
+            pg.get_by_test_id("fault-banner").wait_for(state="visible")
+        second.screenshot(path=str(artifacts_dir / "test_second_page_watches_second.png"),
+                          full_page=True)
+    finally:
+        context.close()
 
 
 # -- last: shutdown with a browser attached --------------------------------------------------------
