@@ -282,6 +282,8 @@ class ServoLoop:
         missing = set(self.config.cameras) - set(goal.cameras)
         if missing:
             raise ValueError(f"goal lacks camera(s) {sorted(missing)} for {self.config.mode}")
+        if not all(_finite(p) for p in goal_pixels(goal).values()):
+            raise ValueError("goal pixels must be finite numbers")
         if self.interlock.faults:
             raise SafetyError(f"no new goal: {self.interlock.describe_faults()}; reset first")
         hit = self.zone_violation(goal_pixels(goal))
@@ -571,6 +573,7 @@ class ServoLoop:
             if self.enabled:  # motion started under presence stops with it
                 self.stop()
                 self.clear_goals()
+                omega = np.zeros(3)
         self._presence = presence
         self._gate_laser(now, uv, desired, lost)
         self.bench.advance(cfg.period_s)

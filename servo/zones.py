@@ -61,6 +61,10 @@ def check_polygon(points_px: Iterable[Iterable[float]], *, name: str = "points"
                          f"got {len(p)}")
     if not np.all(np.isfinite(p)):
         raise ValueError(f"{name} must be finite numbers")
+    same = np.flatnonzero(np.all(np.abs(p - np.roll(p, -1, axis=0)) < 1e-9, axis=1))
+    if len(same):
+        i = int(same[0])
+        raise ValueError(f"{name}: vertices {i} and {(i + 1) % len(p)} are the same point")
     if abs(cv2.contourArea(p.astype(np.float32))) < 1.0:
         raise ValueError(f"{name}: the polygon has (almost) no area (< 1 px^2)")
     n = len(p)
@@ -82,7 +86,7 @@ class NoFireZone:
     polygon_px: np.ndarray
 
     def contains(self, uv_px: Iterable[float]) -> bool:
-        """Inside or on the boundary."""
+        """Inside or on the boundary (OpenCV works in float32: "on" holds to ~3e-5 px)."""
         u, v = (float(x) for x in uv_px)
         return cv2.pointPolygonTest(self.polygon_px.astype(np.float32).reshape(-1, 1, 2),
                                     (u, v), False) >= 0
