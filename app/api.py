@@ -560,7 +560,13 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
         pusher = asyncio.create_task(push())
         try:
             while True:
-                raw = await ws.receive_text()
+                message = await ws.receive()
+                if message["type"] == "websocket.disconnect":
+                    break
+                raw = message.get("text")
+                if raw is None:  # a binary frame: not a command
+                    await ws.close(code=1003, reason="text frames (JSON) only")
+                    break
                 reply = await run_in_threadpool(handle_command, raw, client)
                 await ws.send_text(json.dumps(reply, default=_json_default))
         except (WebSocketDisconnect, WebSocketDisconnected, RuntimeError):

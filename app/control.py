@@ -22,6 +22,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from fastapi import HTTPException
+
 __all__ = ["BodySizeLimit", "ControlLease", "LeaseHeld", "RateLimiter", "check_client_id"]
 
 _CLIENT_RE = re.compile(r"^[A-Za-z0-9._@:\-]{1,64}$")
@@ -193,7 +195,7 @@ class BodySizeLimit:
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
-                    raise _TooLarge
+                    raise _TooLarge(self.max_bytes)
             return message
 
         try:
@@ -209,5 +211,9 @@ class BodySizeLimit:
         await send({"type": "http.response.body", "body": body})
 
 
-class _TooLarge(Exception):
-    pass
+class _TooLarge(HTTPException):
+    """Raised while the body streams in; an HTTPException so that FastAPI, which turns other
+    errors raised while it reads a body into 400, answers 413."""
+
+    def __init__(self, max_bytes: int) -> None:
+        super().__init__(413, f"request body too large (limit {max_bytes} bytes)")

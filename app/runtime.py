@@ -109,6 +109,7 @@ class ConsoleOptions:
     # small disparity range (measured -8..+15 px on the Table II bench).
     match_search_px: float = 40.0
     max_path_points: int = 2000
+    max_path_length_px: float = 4000.0
     max_speed_px_s: float = 2000.0
     path_step_px: float = 2.0
     nominal_px_per_mm: float = 20.8  # f / working distance (1100 px / 53 mm): for mm/s paths
@@ -602,6 +603,11 @@ class Console:
             raise CommandError(422, "a path needs at least 2 points")
         if not (math.isfinite(speed_px_s) and 0 < speed_px_s <= self.options.max_speed_px_s):
             raise CommandError(422, f"speed must be in (0, {self.options.max_speed_px_s}] px/s")
+        length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
+        if length > self.options.max_path_length_px:
+            # Matching costs ~0.5 ms per px of path in the request thread: keep it bounded.
+            raise CommandError(422, f"the path is too long ({length:.0f} px > "
+                                    f"{self.options.max_path_length_px:.0f} px)")
         lead = resample_polyline(pts, self.options.path_step_px)
         if len(lead) < 2:
             raise CommandError(422, "the path has zero length")
