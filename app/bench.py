@@ -17,9 +17,11 @@ import secrets
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -56,11 +58,13 @@ def _mjpeg_fps(base: str, token: str, camera: str, seconds: float, out: dict) ->
     out[camera] = round(n / (time.perf_counter() - t0), 1)
 
 
-def run(seconds: float = 5.0, *, viser: bool = False) -> dict:
+def run(seconds: float = 5.0, *, viser: bool = False, record: bool = True) -> dict:
     port = _free_port()
     token = secrets.token_urlsafe(12)
     cmd = [sys.executable, "-m", "app", "--port", str(port), "--token", token]
     cmd += ["--viser-port", str(_free_port())] if viser else ["--no-viser"]
+    tmp = tempfile.TemporaryDirectory(prefix="laser-bench-")  # never the user's sessions
+    cmd += ["--db", str(Path(tmp.name) / "bench.sqlite")] if record else ["--no-record"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     base = f"http://127.0.0.1:{port}"
     H = {"Authorization": f"Bearer {token}"}
@@ -141,6 +145,7 @@ def run(seconds: float = 5.0, *, viser: bool = False) -> dict:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+        tmp.cleanup()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -148,10 +153,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=5.0, help="length of each measurement")
     ap.add_argument("--viser", action="store_true", help="also run the 3D view")
+    ap.add_argument("--no-record", action="store_true",
+                    help="without session recording (default: recording to a temp file)")
     args = ap.parse_args(argv)
     if not args.seconds > 0:
         ap.error("--seconds must be positive")
-    print(json.dumps(run(args.seconds, viser=args.viser), indent=2))
+    print(json.dumps(run(args.seconds, viser=args.viser, record=not args.no_record), indent=2))
     return 0
 
 
