@@ -275,7 +275,7 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                                 "n_inliers": cc.n_inliers} for c, cc in cal.cameras.items()},
             "F_left_right": None if cal.F_left_right is None else cal.F_left_right.tolist(),
             "period_s": console.loop.config.period_s,
-            "safety": console._safety_json(),
+            "safety": console.safety_json(),
         }
 
     @app.post("/api/target", dependencies=api, summary="Set the desired spot (a click)")

@@ -171,7 +171,7 @@ class Console:
                 config={"mode": self.loop.config.mode,
                         "options": {k: getattr(self.options, k) for k in
                                     self.options.__dataclass_fields__},
-                        "loop": self.config(), "safety": self._safety_json(),
+                        "loop": self.config(), "safety": self.safety_json(),
                         "driver": {k: getattr(self.bench.driver.config, k) for k in
                                    self.bench.driver.config.__dataclass_fields__}},
                 calibration=self.calibration.to_json(),
@@ -449,7 +449,8 @@ class Console:
                 "session": self.recorder.session_id, "dropped": self.recorder.dropped},
         }
 
-    def _safety_json(self) -> dict:
+    def safety_json(self) -> dict:
+        """The interlock and fault thresholds in force (for /api/info and the recording)."""
         s = self.safety
         return {"heartbeat_timeout_s": s.heartbeat_timeout_s,
                 "fire_tolerance_px": s.fire_tolerance_px, "lost_frames": s.lost_frames,
