@@ -7,9 +7,9 @@ rate limits, client identities and the request-size limit.
   for ``command_lease_s`` after its last command. Others may watch (every GET) and may
   always *stop* and *disarm*; anything else they send is refused with 409 naming the holder.
 - Watching pages heartbeat too. So that a hiccup of the holder's heartbeats does not hand
-  control to a watcher, a lapsed lease stays reserved for its holder against *heartbeats*
-  from others for ``takeover_s``; a command (a click) takes it at once, and a holder that
-  closes its WebSocket frees it for everyone.
+  control to a watcher, a lapsed lease of a heartbeating holder stays reserved for it
+  against *heartbeats* from others for ``takeover_s``; a command (a click) takes it at once,
+  and a holder that closes its WebSocket frees it for everyone.
 - Each client gets a token bucket of commands per second (429 beyond it).
 - Request bodies over ``max_body_bytes`` are refused with 413 before they are read whole.
 """
@@ -92,7 +92,12 @@ class ControlLease:
 
     def _current(self, now: float) -> _Lease | None:
         if self._lease is not None and now > self._expiry(self._lease):
-            self._lapsed = (self._lease.holder, self._expiry(self._lease))
+            # Reserved against others' heartbeats only if it was a heartbeating holder (a
+            # page whose heartbeats hiccuped), not a script that only sent commands.
+            if self._lease.heartbeat_s is not None:
+                self._lapsed = (self._lease.holder, self._expiry(self._lease))
+            else:
+                self._lapsed = None
             self._lease = None
         return self._lease
 

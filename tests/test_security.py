@@ -543,3 +543,37 @@ def test_commands_are_audited_with_client_command_ok_status(fresh):
     # The audit lists every command kind with the same fields.
     for r in audit:
         assert {"client", "command", "ok", "status", "t_utc", "args", "result"} <= set(r)
+
+
+def test_lease_takeover_rules_with_a_fake_clock():
+    """A heartbeating holder's hiccup does not hand control to a watcher's heartbeats for
+    takeover_s (a command takes it at once); a script's lapsed command lease is free at once;
+    a released lease is free for everyone."""
+    from app.control import ControlLease, LeaseHeld
+
+    now = [0.0]
+    lease = ControlLease(heartbeat_timeout_s=0.3, command_lease_s=2.0, takeover_s=2.0,
+                         clock=lambda: now[0])
+    lease.claim("page-a", heartbeat=True)
+    now[0] = 0.5  # page-a's heartbeats paused for 0.5 s: lapsed, but reserved
+    with pytest.raises(LeaseHeld, match="page-a"):
+        lease.claim("page-b", heartbeat=True)
+    assert lease.claim("page-a", heartbeat=True)  # the holder itself comes back
+    now[0] = 1.0
+    with pytest.raises(LeaseHeld):
+        lease.claim("page-b", heartbeat=True)
+    now[0] = 2.7  # its last heartbeat at 0.5 s lapsed at 0.8 s: reserved until 2.8 s
+    with pytest.raises(LeaseHeld):
+        lease.claim("page-b", heartbeat=True)
+    now[0] = 2.9
+    assert lease.claim("page-b", heartbeat=True)
+    assert lease.holder() == "page-b"
+    # A command (a click) from another client takes a lapsed lease at once.
+    now[0] = 3.3
+    assert lease.claim("page-c")
+    # A script's command lease lapsing leaves nothing reserved.
+    now[0] = 6.0
+    assert lease.claim("page-d", heartbeat=True)
+    # Release frees it for anyone immediately.
+    assert lease.release("page-d")
+    assert lease.claim("page-e", heartbeat=True)

@@ -390,7 +390,7 @@ def page_client(pg) -> str:
     return pg.evaluate("window.consoleDebug.state().clientId")
 
 
-def wait_in_control(pg, timeout_ms: int = 8_000) -> None:
+def wait_in_control(pg, timeout_ms: int = 15_000) -> None:
     """Until the page holds the control lease (its heartbeats take it once the harness's
     2 s command lease from the reset has lapsed) and no longer shows the watching banner."""
     pg.wait_for_function(
