@@ -577,8 +577,7 @@ class ServoLoop:
         self._presence = presence
         self._gate_laser(now, uv, desired, lost)
         self.bench.advance(cfg.period_s)
-        tel = replace(self._telemetry(uv, desired, errors, omega, t1 - t0, t2 - t1, event),
-                      clock_s=now)
+        tel = self._telemetry(uv, desired, errors, omega, t1 - t0, t2 - t1, event, now)
         self.t_s += cfg.period_s
         self._n.iteration += 1
         return tel
@@ -627,7 +626,8 @@ class ServoLoop:
             return "converged"
         return None
 
-    def _telemetry(self, uv, desired, errors, omega, detect_s, control_s, event) -> Telemetry:
+    def _telemetry(self, uv, desired, errors, omega, detect_s, control_s, event,
+                   clock_s) -> Telemetry:
         cams = self.config.cameras
         st = self.bench.driver.status()
         errs = [float(np.hypot(*e)) for e in errors.values() if e is not None]
@@ -642,7 +642,7 @@ class ServoLoop:
             mirror_rad=st.angles_rad, command_rad=st.command_rad, output_v=st.output_v,
             detect_s=detect_s, control_s=control_s, event=event,
             laser=self.interlock.state,
-            faults=tuple(f.code for f in self.interlock.faults),
+            faults=tuple(f.code for f in self.interlock.faults), clock_s=clock_s,
         )
 
     def run(self, n_steps: int) -> list[Telemetry]:
