@@ -223,14 +223,10 @@ class Console:
     # -- threads -----------------------------------------------------------------------------
     def _step_once(self, late_s: float) -> Telemetry:
         tel = self.loop.step(late_s=late_s)
-        loop = self.loop
-        # What the state snapshot shows besides the record, taken in the same instant.
-        snap = {"pending_goals": loop.pending_goals, "enabled": loop.enabled,
-                "fire_conditions": loop.interlock.conditions.to_json()}
-        if tel.faults != self._seen_faults or self._snap is None:
-            snap["faults"] = [f.to_json() for f in loop.faults]
-        else:
-            snap["faults"] = self._snap["faults"]
+        # What the state snapshot shows besides the record, taken in the same instant (the
+        # fault list is rebuilt only when it changed).
+        unchanged = self._snap is not None and tel.faults == self._seen_faults
+        snap = self._loop_snapshot(self._snap["faults"] if unchanged else None)
         with self._lock:
             self._snap = snap
             self._last = tel
@@ -244,6 +240,12 @@ class Console:
             self._warn(f"servo loop late ({self.loop.last_overrun}): mirror held one step")
         self._record(tel)
         return tel
+
+    def _loop_snapshot(self, faults: list[dict] | None = None) -> dict:
+        loop = self.loop
+        return {"pending_goals": loop.pending_goals, "enabled": loop.enabled,
+                "fire_conditions": loop.interlock.conditions.to_json(),
+                "faults": faults if faults is not None else [f.to_json() for f in loop.faults]}
 
     def _record(self, tel: Telemetry) -> None:
         """Telemetry to the recorder (queued), and the laser/fault transitions as events."""
@@ -413,9 +415,7 @@ class Console:
         with self._lock:
             tel, snap = self._last, self._snap
         if tel is None or snap is None:  # not stepped yet
-            snap = {"pending_goals": self.loop.pending_goals, "enabled": self.loop.enabled,
-                    "fire_conditions": self.loop.interlock.conditions.to_json(),
-                    "faults": [f.to_json() for f in self.loop.faults]}
+            snap = self._loop_snapshot()
         cfg = self.loop.config
         cams = cfg.cameras
 
@@ -571,7 +571,9 @@ class Console:
         goal.inner = PointGoal(pixels)
         return {"targets": self._targets_json(pixels), "lead": goal.lead}
 
-    def _validate_points(self, camera: str, points: Sequence[Sequence[float]]) -> np.ndarray:
+    def _validate_points(self, camera: str, points: Sequence[Sequence[float]], *,
+                         what: str = "point") -> np.ndarray:
+        """(N, 2) finite pixels inside ``camera``'s image, at most ``max_path_points``."""
         pts = np.asarray(points, float)
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
             raise CommandError(422, "points must be a non-empty list of [u, v] pairs")
@@ -581,7 +583,7 @@ class Console:
         if not np.all(np.isfinite(pts)):
             raise CommandError(422, "points must be finite numbers")
         for i, p in enumerate(pts):
-            self._check_in_image(camera, p, what=f"point {i}")
+            self._check_in_image(camera, p, what=f"{what} {i}")
         return pts
 
     def set_targets(self, camera: str, points: Sequence[Sequence[float]]) -> dict:
@@ -720,11 +722,7 @@ class Console:
 
     def add_zone(self, camera: str, points: Sequence[Sequence[float]]) -> dict:
         self._check_camera(camera)
-        pts = np.asarray(points, float)
-        if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
-            raise CommandError(422, "points must be a list of finite [u, v] pairs")
-        for i, p in enumerate(pts):
-            self._check_in_image(camera, p, what=f"zone vertex {i}")
+        pts = self._validate_points(camera, points, what="zone vertex")
 
         def run() -> dict:
             try:
