@@ -194,8 +194,30 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
         except ValueError as exc:
             raise HTTPException(422, str(exc)) from exc
 
-    def execute(name: str, client: str, body: BaseModel | None,
-                fn: Callable[[], Any]) -> Any:
+    # What each command does with its (validated) body: one table for REST and WebSocket.
+    actions: dict[str, Callable[[Any], Any]] = {
+        "target": lambda b: console.set_target(b.camera, b.u, b.v, correct=b.correct),
+        "targets": lambda b: console.set_targets(b.camera, b.points),
+        "path": lambda b: console.set_path(b.camera, b.points, speed_px_s=b.speed_px_s,
+                                           speed_mm_s=b.speed_mm_s, preview=b.preview),
+        "config": lambda b: console.configure(**b.model_dump(exclude_none=True)),
+        "servo_start": lambda _: console.start_servo(),
+        "servo_stop": lambda _: console.stop_servo(),
+        "stop": lambda _: console.emergency_stop(),
+        "clear": lambda _: console.clear(),
+        "undo": lambda _: console.undo(),
+        "arm": lambda _: console.arm(),
+        "disarm": lambda _: console.disarm(),
+        "heartbeat": lambda b: console.heartbeat(b.fire),
+        "reset": lambda _: console.reset(),
+        "zone_add": lambda b: console.add_zone(b.camera, b.points),
+        "zone_delete": lambda b: console.delete_zone(b.zone),
+        "zones_clear": lambda _: console.delete_zone(None),
+        "recover": lambda _: console.recover(),
+    }
+    assert set(actions) == set(_COMMANDS)
+
+    def execute(name: str, client: str, body: BaseModel | None) -> Any:
         """Rate limit, lease, run, audit: every command goes through here (REST and WS).
         Raises CommandError (status, message) when refused."""
         _, needs_control, kind = _COMMANDS[name]
@@ -209,7 +231,7 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                     lease.claim(client, heartbeat=(name == "heartbeat"))
                 except LeaseHeld as exc:
                     raise CommandError(409, str(exc)) from exc
-            result = fn()
+            result = actions[name](body)
         except CommandError as exc:
             if name != "heartbeat" or audit_heartbeat(client, body, exc.status):
                 console.audit(client=client, command=name, args=args, ok=False,
@@ -232,9 +254,9 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
             last_heartbeat.pop(next(iter(last_heartbeat)))
         return changed
 
-    def rest(name: str, request: Request, body: BaseModel | None, fn: Callable[[], Any]):
+    def rest(name: str, request: Request, body: BaseModel | None = None):
         try:
-            return execute(name, client_of(request), body, fn)
+            return execute(name, client_of(request), body)
         except CommandError as exc:
             raise HTTPException(exc.status, exc.message) from exc
 
@@ -280,55 +302,51 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
 
     @app.post("/api/target", dependencies=api, summary="Set the desired spot (a click)")
     def post_target(body: TargetIn, request: Request) -> dict:
-        return rest("target", request, body, lambda: console.set_target(
-            body.camera, body.u, body.v, correct=body.correct))
+        return rest("target", request, body)
 
     @app.post("/api/targets", dependencies=api, summary="Targets visited in order")
     def post_targets(body: TargetsIn, request: Request) -> dict:
-        return rest("targets", request, body,
-                    lambda: console.set_targets(body.camera, body.points))
+        return rest("targets", request, body)
 
     @app.post("/api/path", dependencies=api, summary="Follow a drawn path at constant speed")
     def post_path(body: PathIn, request: Request) -> dict:
-        return rest("path", request, body, lambda: console.set_path(
-            body.camera, body.points, speed_px_s=body.speed_px_s,
-            speed_mm_s=body.speed_mm_s, preview=body.preview))
+        return rest("path", request, body)
 
     @app.post("/api/servo/start", dependencies=api, summary="Start servoing")
     def servo_start(request: Request) -> dict:
-        return rest("servo_start", request, None, console.start_servo)
+        return rest("servo_start", request)
 
     @app.post("/api/servo/stop", dependencies=api, summary="Stop servoing, hold the mirror")
     def servo_stop(request: Request) -> dict:
-        return rest("servo_stop", request, None, console.stop_servo)
+        return rest("servo_stop", request)
 
     @app.post("/api/stop", dependencies=api,
               summary="STOP: laser standby, mirror held, targets cleared; latched")
     def stop_now(request: Request) -> dict:
-        return rest("stop", request, None, console.emergency_stop)
+        return rest("stop", request)
 
     @app.post("/api/stop/reset", dependencies=api,
               summary="Clear the latched stop and faults (409 if a cause remains)")
     def stop_reset(request: Request) -> dict:
-        return rest("reset", request, None, console.reset)
+        return rest("reset", request)
 
     @app.post("/api/laser/arm", dependencies=api, summary="Treatment laser STANDBY -> READY")
     def laser_arm(request: Request) -> dict:
-        return rest("arm", request, None, console.arm)
+        return rest("arm", request)
 
     @app.post("/api/laser/disarm", dependencies=api, summary="Treatment laser -> STANDBY")
     def laser_disarm(request: Request) -> dict:
-        return rest("disarm", request, None, console.disarm)
+        return rest("disarm", request)
 
     @app.post("/api/heartbeat", dependencies=api,
               summary="Operator presence every 100 ms; fire = hold-to-fire pressed")
     def heartbeat(body: HeartbeatIn, request: Request) -> dict:
-        return rest("heartbeat", request, body, lambda: console.heartbeat(body.fire))
+        return rest("heartbeat", request, body)
 
     @app.post("/api/mirror/recover", dependencies=api,
               summary="Move the mirror back to where the spot was last seen")
     def mirror_recover(request: Request) -> dict:
-        return rest("recover", request, None, console.recover)
+        return rest("recover", request)
 
     @app.get("/api/zones", dependencies=api, summary="No-fire zones")
     def get_zones() -> dict:
@@ -336,25 +354,23 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
 
     @app.post("/api/zones", dependencies=api, summary="Add a no-fire zone (polygon, px)")
     def post_zone(body: ZoneIn, request: Request) -> dict:
-        return rest("zone_add", request, body,
-                    lambda: console.add_zone(body.camera, body.points))
+        return rest("zone_add", request, body)
 
     @app.delete("/api/zones", dependencies=api, summary="Delete every no-fire zone")
     def delete_zones(request: Request) -> dict:
-        return rest("zones_clear", request, None, lambda: console.delete_zone(None))
+        return rest("zones_clear", request)
 
     @app.delete("/api/zones/{zone_id}", dependencies=api, summary="Delete one no-fire zone")
     def delete_zone(zone_id: ZoneId, request: Request) -> dict:
-        return rest("zone_delete", request, ZoneRef(zone=zone_id),
-                    lambda: console.delete_zone(zone_id))
+        return rest("zone_delete", request, ZoneRef(zone=zone_id))
 
     @app.post("/api/clear", dependencies=api, summary="Clear targets and paths")
     def clear(request: Request) -> dict:
-        return rest("clear", request, None, console.clear)
+        return rest("clear", request)
 
     @app.post("/api/undo", dependencies=api, summary="Drop the last queued target or path")
     def undo(request: Request) -> dict:
-        return rest("undo", request, None, console.undo)
+        return rest("undo", request)
 
     @app.get("/api/config", dependencies=api, summary="Mode, law, gain, tolerance")
     def get_config() -> dict:
@@ -362,8 +378,7 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
 
     @app.patch("/api/config", dependencies=api, summary="Change mode, law, gain, tolerance")
     def patch_config(body: ConfigPatch, request: Request) -> dict:
-        return rest("config", request, body,
-                    lambda: console.configure(**body.model_dump(exclude_none=True)))
+        return rest("config", request, body)
 
     @app.get("/api/telemetry", dependencies=api, summary="Recent telemetry records")
     def get_telemetry(since: Annotated[float | None, Query(allow_inf_nan=False)] = None,
@@ -451,29 +466,6 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                                  headers={"Cache-Control": "no-store"})
 
     # -- WebSocket ----------------------------------------------------------------------------
-    def ws_call(name: str, b: Any) -> Callable[[], Any]:
-        table: dict[str, Callable[[], Any]] = {
-            "target": lambda: console.set_target(b.camera, b.u, b.v, correct=b.correct),
-            "targets": lambda: console.set_targets(b.camera, b.points),
-            "path": lambda: console.set_path(b.camera, b.points, speed_px_s=b.speed_px_s,
-                                             speed_mm_s=b.speed_mm_s, preview=b.preview),
-            "config": lambda: console.configure(**b.model_dump(exclude_none=True)),
-            "servo_start": console.start_servo,
-            "servo_stop": console.stop_servo,
-            "stop": console.emergency_stop,
-            "clear": console.clear,
-            "undo": console.undo,
-            "arm": console.arm,
-            "disarm": console.disarm,
-            "heartbeat": lambda: console.heartbeat(b.fire),
-            "reset": console.reset,
-            "zone_add": lambda: console.add_zone(b.camera, b.points),
-            "zone_delete": lambda: console.delete_zone(b.zone),
-            "zones_clear": lambda: console.delete_zone(None),
-            "recover": console.recover,
-        }
-        return table[name]
-
     def handle_command(raw: str, client: str) -> dict:
         if len(raw) > max_body_bytes:
             return {"type": "reply", "id": None, "ok": False, "status": 413,
@@ -496,7 +488,7 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
             if model is not None:
                 fields = {k: v for k, v in msg.items() if k not in ("type", "id")}
                 body = model.model_validate(fields)
-            result = execute(cmd.type, client, body, ws_call(cmd.type, body))
+            result = execute(cmd.type, client, body)
             return {"type": "reply", "id": cmd.id, "ok": True, "result": result}
         except CommandError as exc:
             return {"type": "reply", "id": cmd.id, "ok": False, "status": exc.status,
