@@ -1,7 +1,11 @@
-"""Start the surgeon console on the simulated stereo bench.
+"""Start the surgeon console (default: on the simulated stereo bench).
 
-    laser-console [--host 127.0.0.1] [--port 8000] [--viser-port 8080] [--mode stereo]
-                  [--token TOKEN] [--db PATH | --no-record] [--allowed-host NAME ...]
+    laser-console [--bench sim|FILE] [--host 127.0.0.1] [--port 8000] [--viser-port 8080]
+                  [--mode stereo] [--token TOKEN] [--db PATH | --no-record]
+                  [--no-images | --image-fps 10 --image-codec jpeg|png]
+                  [--max-sessions-gb 20]
+                  [--allowed-host NAME ...]
+    laser-console --bench FILE --check     # bring-up check of a bench, exit 0 or 1
 
 Prints the page URL (with the access token) and stops cleanly on Ctrl-C / SIGTERM: the
 servo loop, frame and 3D-view threads are stopped, the laser put in standby, the mirror
@@ -13,6 +17,7 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import logging
+import math
 import os
 import secrets
 import signal
@@ -23,6 +28,10 @@ from collections.abc import Sequence
 import numpy as np
 import uvicorn
 
+from servo.assemble import open_bench, sim_bench
+from servo.benchfile import BenchFileError
+from servo.bringup import check_bench
+from servo.dose import SpotModel
 from servo.geometry import transform_points
 from servo.recording import default_db_path
 
@@ -46,6 +55,12 @@ def _is_loopback(host: str) -> bool:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="laser-console", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bench", default="sim", metavar="sim|FILE",
+                    help="the bench: 'sim' (the simulated Table II bench, default) or a bench "
+                         "file (TOML, see benches/)")
+    ap.add_argument("--check", action="store_true",
+                    help="open every device of the bench, grab, move the mirror a small step "
+                         "and back, check the calibration; print a report and exit 0 or 1")
     ap.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     ap.add_argument("--port", type=int, default=8000, help="web console port (default 8000)")
     ap.add_argument("--viser-port", type=int, default=8080,
@@ -53,13 +68,31 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
     ap.add_argument("--mode", choices=["mono", "stereo"], default="stereo")
     ap.add_argument("--specular", action="store_true",
-                    help="render specular highlights on the simulated tissue")
+                    help="render specular highlights on the simulated tissue (--bench sim)")
     ap.add_argument("--token", default=os.environ.get("LASER_CONSOLE_TOKEN"),
                     help="access token (default: $LASER_CONSOLE_TOKEN, else a random one)")
     ap.add_argument("--db", default=None,
                     help="session recording (SQLite) file (default: $LASER_CONSOLE_DB, else "
                          "~/.local/share/laser-console/sessions.sqlite)")
     ap.add_argument("--no-record", action="store_true", help="do not record the session")
+    ap.add_argument("--no-images", action="store_true",
+                    help="record telemetry and events only, not the camera images")
+    ap.add_argument("--image-fps", type=float, default=10.0,
+                    help="camera images recorded per second per camera (default 10)")
+    ap.add_argument("--image-every", type=int, default=None, metavar="N",
+                    help="record every N-th camera frame instead of --image-fps")
+    ap.add_argument("--image-codec", choices=["jpeg", "png"], default="jpeg",
+                    help="jpeg (quality 90, default) or png (lossless, slow)")
+    ap.add_argument("--max-sessions-gb", type=float, default=20.0,
+                    help="disk limit of all sessions' images, oldest session removed first "
+                         "(default 20; 0 = no limit)")
+    ap.add_argument("--power-w", type=float, default=2.0,
+                    help="treatment laser power for the dose on the tissue (W, default 2)")
+    ap.add_argument("--spot-diameter-mm", type=float, default=0.5,
+                    help="treatment spot diameter on the tissue (mm, default 0.5)")
+    ap.add_argument("--max-fluence-j-cm2", type=float, default=None,
+                    help="fluence limit per area enforced by the interlock (J/cm^2; "
+                         "default none)")
     ap.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
                     help="extra Host header value to accept (DNS-rebinding allowlist; the "
                          "bind address and localhost are always accepted)")
@@ -70,6 +103,21 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
             ap.error(f"--{name.replace('_', '-')} must be a port number (0-65535)")
     if args.token is not None and len(args.token) < 8:
         ap.error("--token must be at least 8 characters")
+    if not (args.image_fps > 0 and args.image_fps <= 1000):
+        ap.error("--image-fps must be in (0, 1000]")
+    if args.image_every is not None and args.image_every < 1:
+        ap.error("--image-every must be an integer >= 1")
+    if args.max_sessions_gb < 0:
+        ap.error("--max-sessions-gb must be >= 0")
+    try:
+        SpotModel(args.power_w, args.spot_diameter_mm)
+    except ValueError as exc:
+        ap.error(f"--power-w / --spot-diameter-mm: {exc}")
+    if args.max_fluence_j_cm2 is not None and not (
+            math.isfinite(args.max_fluence_j_cm2) and args.max_fluence_j_cm2 > 0):
+        ap.error("--max-fluence-j-cm2 must be a positive fluence (J/cm^2)")
+    if args.specular and args.bench != "sim":
+        ap.error("--specular is for --bench sim (a bench file sets [sim] specular)")
     return args
 
 
@@ -106,7 +154,7 @@ class ViewPublisher:
 def target_from_3d(console: Console, X_mm: np.ndarray) -> None:
     """A click on the tissue in the 3D view: project the point into the lead (left) image
     through the auxiliary mirror (eq. 15) and set it as the desired spot."""
-    rig = console.bench.rig
+    rig = console.opened.rig
     uv = rig.cameras["left"].project(transform_points(rig.aux.w_D, np.asarray(X_mm)))[0]
     try:
         console.set_target("left", float(uv[0]), float(uv[1]))
@@ -118,21 +166,50 @@ def _raise_system_exit(signum: int, frame: object) -> None:
     raise SystemExit(0)
 
 
+def _open(args: argparse.Namespace):
+    """The bench of ``--bench``; a bench file or calibration that cannot be used exits 2
+    with the reason."""
+    try:
+        if args.bench == "sim":
+            return sim_bench(specular=args.specular)
+        return open_bench(args.bench)
+    except BenchFileError as exc:
+        print(f"laser-console: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.check:
+        try:
+            report = check_bench(args.bench)
+        except BenchFileError as exc:
+            print(f"laser-console: {exc}", file=sys.stderr)
+            return 2
+        print(report.text(), flush=True)
+        return 0 if report.ok else 1
     token = args.token or secrets.token_urlsafe(18)
     if not _is_loopback(args.host):
         log.warning("binding %s: the console is reachable from the network; protect the "
                     "token", args.host)
     db = None if args.no_record else str(args.db or default_db_path())
-    console = Console(ConsoleOptions(mode=args.mode, specular=args.specular, db_path=db))
+    console = Console(ConsoleOptions(
+        mode=args.mode, db_path=db, images=not args.no_images, image_fps=args.image_fps,
+        image_every_n=args.image_every,
+        image_codec=args.image_codec, max_sessions_gb=args.max_sessions_gb or None,
+        power_w=args.power_w, spot_diameter_mm=args.spot_diameter_mm,
+        max_fluence_j_cm2=args.max_fluence_j_cm2),
+        bench=_open(args))
     view = publisher = None
     viser_url = None
-    if not args.no_viser:
+    if not args.no_viser and console.opened.rig is None:
+        log.warning("no 3D view: the bench file describes hardware, whose geometry the "
+                    "console does not know")
+    elif not args.no_viser:
         from .view3d import BenchView
 
-        view = BenchView(console.bench.rig, host=args.host, port=args.viser_port,
+        view = BenchView(console.opened.rig, host=args.host, port=args.viser_port,
                          on_target=lambda X: target_from_3d(console, X))
         shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
         viser_url = f"http://{shown}:{view.port}"

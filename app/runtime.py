@@ -6,7 +6,8 @@ Threads
   then runs queued commands (so nothing else ever touches the loop), and publishes a
   snapshot. Web requests never run servo code themselves, and never wait on the loop for
   longer than a command takes.
-- *frames*: JPEG-encodes the latest frames at the camera rate for the web panes.
+- *frames*: JPEG-encodes the latest frames at the camera rate for the web panes
+  (:class:`app.frames.JpegEncoder`).
 
 Commands raise :class:`CommandError` (with an HTTP status the API passes on) when a request
 cannot be honoured; state is left as it was. Safety refusals (:class:`servo.safety.
@@ -20,14 +21,15 @@ the loop), every fault and laser state change, and the API's audit log.
 from __future__ import annotations
 
 import gc
+import json
 import logging
-import math
 import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future
+from contextlib import contextmanager
 from dataclasses import dataclass
 from queue import Empty, SimpleQueue
 from typing import Any, Literal
@@ -35,53 +37,27 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
+from servo import imagestore
+from servo.assemble import OpenedBench, sim_bench
+from servo.calhealth import CalibrationHealth
 from servo.calibration import Calibration
-from servo.goals import Goal, LeadGoal, PathGoal, PointGoal, resample_polyline
-from servo.loop import MODE_CAMERAS, LoopConfig, ServoLoop, Telemetry
-from servo.matching import match_along_epipolar
-from servo.reach import beam_direction_for_targets, field_of_view_mask, mirror_angles_for
+from servo.dose import DoseTracker, SpotModel, fluence_overlay_rgba, save_fluence
+from servo.goals import Goal, LeadGoal, PointGoal
+from servo.imagestore import ImageRecorder
+from servo.loop import LoopConfig, ServoLoop, Telemetry
+from servo.planning import PlanningError, PlanningOptions, TargetPlanner
 from servo.recording import SessionRecorder
-from servo.render import RenderConfig
 from servo.safety import SafetyConfig, SafetyError
-from servo.sim import SimulatedBench
+from servo.timing import MirrorLimits, image_gain_px_per_rad
+
+from .frames import JpegEncoder, RateMeter
+from .heartbeats import HeartbeatMonitor
 
 log = logging.getLogger(__name__)
 
 __all__ = ["CommandError", "Console", "ConsoleOptions"]
 
 Camera = Literal["left", "right"]
-
-
-def _running_median(values: np.ndarray, width: int) -> np.ndarray:
-    """Running median (N, k) over ``width`` rows, shrinking at the ends."""
-    half = width // 2
-    return np.array([np.median(values[max(0, i - half):i + half + 1], axis=0)
-                     for i in range(len(values))])
-
-
-def _shows_tissue(image: np.ndarray, uv: np.ndarray) -> bool:
-    """Whether the pixel nearest ``uv`` (clamped to the image) shows lit tissue."""
-    mask = field_of_view_mask(image)
-    h, w = mask.shape
-    u = min(max(int(round(uv[0])), 0), w - 1)
-    v = min(max(int(round(uv[1])), 0), h - 1)
-    return bool(mask[v, u])
-
-
-class _RateMeter:
-    """Events per second, refreshed every ``window_s`` (loop rate, frame rate)."""
-
-    def __init__(self, window_s: float) -> None:
-        self.window_s = window_s
-        self.hz = 0.0
-        self._t0 = time.perf_counter()
-        self._n = 0
-
-    def tick(self, now: float) -> None:
-        self._n += 1
-        if now - self._t0 >= self.window_s:
-            self.hz = self._n / (now - self._t0)
-            self._t0, self._n = now, 0
 
 
 class CommandError(Exception):
@@ -99,10 +75,9 @@ class ConsoleOptions:
 
     mode: Literal["mono", "stereo"] = "stereo"
     period_s: float = 0.002
-    camera_fps: float = 30.0
+    camera_fps: float = 30.0  # JPEG frames per second for the page's panes
     jpeg_quality: int = 80
     history_s: float = 6.0
-    specular: bool = False  # optional wet-tissue highlights (laser-console --specular)
     match_min_score: float = 0.3
     # Stereo matches are searched within this distance of the clicked pixel along the
     # epipolar line: both cameras aim at the fold, so the tissue's depth range maps to a
@@ -115,50 +90,111 @@ class ConsoleOptions:
     nominal_px_per_mm: float = 20.8  # f / working distance (1100 px / 53 mm): for mm/s paths
     # A loop step that starts this late, or computes this long, latches loop_overrun. A
     # general-purpose OS under load delays the 2 ms loop by up to 20-60 ms now and then
-    # (measured: python -m app.soak); a real installation needs a real-time kernel.
+    # (measured: python -m tools.soak); a real installation needs a real-time kernel.
     overrun_s: float = 0.1
     fire_tolerance_px: float = 2.0
     db_path: str | None = None  # session recording (SQLite); None: not recorded
+    # Camera images in the session (servo.imagestore), beside the database.
+    images: bool = True
+    image_fps: float = 10.0
+    image_every_n: int | None = None  # every N-th camera frame instead of image_fps
+    image_codec: str = "jpeg"
+    image_segment_s: float = 5.0
+    max_sessions_gb: float | None = 20.0  # all sessions' images; oldest removed first
+    # Dose on the tissue (servo.dose): the treatment spot, and the interlock's limit.
+    power_w: float = 2.0
+    spot_diameter_mm: float = 0.5
+    spot_profile: Literal["top_hat", "gaussian"] = "top_hat"
+    max_fluence_j_cm2: float | None = None
 
 
 class Console:
-    """Simulated bench + servo loop running in the background.
+    """A bench + servo loop running in the background.
 
     Use :meth:`start` / :meth:`stop` (or a ``with`` block); commands are methods that run in
     the loop thread and return JSON-ready dicts.
+
+    Parameters
+    ----------
+    options : start-up options.
+    bench : the opened, calibrated bench (:func:`servo.assemble.open_bench`); default the
+        simulated Table II bench (:func:`servo.assemble.sim_bench`). The console closes it
+        in :meth:`stop`.
     """
 
-    def __init__(self, options: ConsoleOptions | None = None) -> None:
+    def __init__(self, options: ConsoleOptions | None = None, *,
+                 bench: OpenedBench | None = None) -> None:
         self.options = opts = options or ConsoleOptions()
-        self.bench = SimulatedBench(render=RenderConfig(specular=opts.specular))
-        self.calibration: Calibration = self.bench.calibrate()
+        self.opened = bench if bench is not None else sim_bench()
+        if self.opened.calibration is None:
+            raise ValueError("bench: the console needs a calibrated bench (open it with "
+                             "calibrated=True)")
+        self.bench = self.opened.bench
+        self.calibration: Calibration = self.opened.calibration
         self.safety = SafetyConfig(overrun_s=opts.overrun_s,
-                                   fire_tolerance_px=opts.fire_tolerance_px)
-        self.loop = ServoLoop(self.bench, self.bench.rig.steering, calibration=self.calibration,
+                                   fire_tolerance_px=opts.fire_tolerance_px,
+                                   stale_frame_s=self.opened.spec.cameras.stale_frame_ms * 1e-3)
+        self.health = CalibrationHealth(
+            self.calibration, limit_px=self.opened.spec.calibration.health_limit_px)
+        self._health_ok = True
+        self.dose: DoseTracker | None = None
+        self.dose_problem: str | None = None
+        self._dose_writer: threading.Thread | None = None
+        spot = SpotModel(opts.power_w, opts.spot_diameter_mm, opts.spot_profile)
+        if self.calibration.stereo is not None:
+            self.dose = DoseTracker(self.calibration.stereo, spot,
+                                    max_fluence_j_cm2=opts.max_fluence_j_cm2)
+        else:
+            self.dose_problem = ("the calibration has no metric stereo (written before it "
+                                 "existed, or one camera): no dose is counted; recalibrate "
+                                 f"with python -m servo.calibrate --bench {self.opened.path}")
+            if opts.max_fluence_j_cm2 is not None:
+                raise ValueError(f"max_fluence_j_cm2: {self.dose_problem}")
+        self.loop = ServoLoop(self.bench, calibration=self.calibration,
                               config=LoopConfig(mode=opts.mode, period_s=opts.period_s),
-                              safety=self.safety, clock=time.monotonic)
+                              safety=self.safety, clock=time.monotonic, health=self.health,
+                              dose=self.dose)
         self.recorder: SessionRecorder | None = None
+        self.images: ImageRecorder | None = None
         self._seen_laser = self.loop.laser
         self._seen_faults: tuple[str, ...] = ()
-        self.size_px = {c: (cam.width_px, cam.height_px)
-                        for c, cam in self.bench.rig.cameras.items()}
+        self.size_px = {c: self.bench.cameras.image_size_px(c)
+                        for c in self.bench.cameras.camera_names}
+        self.planner = TargetPlanner(
+            self.calibration, image_size_px=self.size_px, kinematics=self.loop.kinematics,
+            angle_limit_rad=self.bench.driver.angle_limit_rad,
+            zone_violation=self.loop.zone_violation,
+            options=PlanningOptions(
+                match_min_score=opts.match_min_score, match_search_px=opts.match_search_px,
+                max_path_points=opts.max_path_points,
+                max_path_length_px=opts.max_path_length_px,
+                max_speed_px_s=opts.max_speed_px_s, path_step_px=opts.path_step_px,
+                nominal_px_per_mm=opts.nominal_px_per_mm),
+            path_limits=self._path_limits())
         self._commands: SimpleQueue[tuple[Callable[[], Any], Future]] = SimpleQueue()
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self._frames_cv = threading.Condition()
         self._threads: list[threading.Thread] = []
         n_hist = int(opts.history_s / opts.period_s)
         self._history: deque[Telemetry] = deque(maxlen=n_hist)
         self._last: Telemetry | None = None
         self._frames: dict[str, np.ndarray] = {}
-        self._jpeg: dict[str, bytes] = {}
-        self.frame_seq = 0
-        self._loop_rate = _RateMeter(0.5)
-        self._frame_rate = _RateMeter(1.0)
+        self.jpeg = JpegEncoder(self.latest_frames, fps=opts.camera_fps,
+                                quality=opts.jpeg_quality)
+        self._loop_rate = RateMeter(0.5)
         self.overruns = 0
         self.max_late_s = 0.0
         self._snap: dict | None = None
         self._warnings: deque[tuple[float, str]] = deque(maxlen=16)
+        self.heartbeats = HeartbeatMonitor()  # gaps between heartbeats reaching the server
+
+    def _path_limits(self) -> MirrorLimits:
+        """The spot's speed and acceleration limits on paths, in the left (lead) image, from
+        the mirror driver's rate limits and the calibration's image scale."""
+        left = self.calibration.cameras["left"]
+        gain = image_gain_px_per_rad(left.K, left.c_R_m, self.loop.kinematics)
+        return MirrorLimits.from_driver(self.bench.driver, gain,
+                                        period_s=self.options.period_s)
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> Console:
@@ -172,31 +208,41 @@ class Console:
                         "options": {k: getattr(self.options, k) for k in
                                     self.options.__dataclass_fields__},
                         "loop": self.config(), "safety": self.safety_json(),
-                        "driver": {k: getattr(self.bench.driver.config, k) for k in
-                                   self.bench.driver.config.__dataclass_fields__}},
+                        "bench_file": self.opened.spec.model_dump(mode="json"),
+                        "bench_path": str(self.opened.path)},
                 calibration=self.calibration.to_json(),
-                meta={"bench": "simulated Table II", "python": sys.version.split()[0],
+                meta={"bench": self.bench.name, "python": sys.version.split()[0],
                       "image_size_px": {c: list(wh) for c, wh in self.size_px.items()}})
+            if self.options.images:
+                self._start_images()
         # Python switches threads every 5 ms by default: make the GIL change hands more
         # often so the 2 ms loop is not kept waiting behind a request thread.
         sys.setswitchinterval(0.0005)
         gc.freeze()  # start-up objects (bench, calibration, textures) leave the GC's scans
         self._step_once(0.0)  # frames and a snapshot exist before the first request
-        for name, target in (("servo-loop", self._run_loop), ("frames", self._run_frames)):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
+        t = threading.Thread(target=self._run_loop, name="servo-loop", daemon=True)
+        t.start()
+        self._threads.append(t)
+        self.jpeg.start()
         return self
 
     def stop(self) -> None:
         self._stop.set()
-        with self._frames_cv:
-            self._frames_cv.notify_all()
+        self.jpeg.stop()
         for t in self._threads:
             t.join(timeout=5.0)
         self._threads.clear()
         self.loop.interlock.disarm()
         self.bench.driver.hold()
+        try:
+            self.bench.close()  # laser off, mirror held and released, cameras closed
+        except Exception:
+            log.exception("closing the bench failed")
+        if self.images is not None:
+            self.images.stop()
+        if self.recorder is not None and self.dose is not None and self.dose.emitting_s > 0:
+            self.wait_dose_map()
+            self._dose_map_writer(self.dose.summary())()  # the final map, whatever was skipped
         if self.recorder is not None:
             self.recorder.event("servo", "shutdown", "console stopped: laser standby, "
                                 "mirror held", t_s=self.loop.t_s)
@@ -209,6 +255,36 @@ class Console:
                 break
             if fut.set_running_or_notify_cancel():
                 fut.set_exception(CommandError(503, "console is shutting down"))
+
+    def _start_images(self) -> None:
+        """Camera images into the session (:mod:`servo.imagestore`), fed from the frames
+        and the record the loop publishes. When they cannot be written (disk full), the
+        laser goes to standby and cannot be armed: an unrecorded treatment is not allowed."""
+        opts, rec = self.options, self.recorder
+        assert rec is not None and rec.session_id is not None
+
+        def failed(message: str) -> None:
+            self._warn(message)
+            rec.event("recording", "images_failed", message)
+            try:
+                self.submit(self.loop.disarm)
+            except Exception:  # stopping: the bench is closed anyway
+                log.exception("disarming after the recording failed")
+
+        self.images = ImageRecorder(
+            rec.path, rec.session_id, lambda: (self.latest_frames(), self.last_telemetry()),
+            fps=opts.image_fps, every_n=opts.image_every_n, codec=opts.image_codec,
+            segment_s=opts.image_segment_s,
+            max_bytes=None if opts.max_sessions_gb is None else int(opts.max_sessions_gb * 1e9),
+            on_failure=failed).start()
+
+    def recording_problem(self) -> str | None:
+        """Why the session cannot be recorded now (None when it can, or is not recorded)."""
+        if self.images is not None and self.images.error is not None:
+            return self.images.error
+        if self.recorder is not None and self.recorder.write_failing:
+            return f"session recording is failing ({self.recorder.last_error})"
+        return None
 
     def __enter__(self) -> Console:
         return self.start()
@@ -232,10 +308,17 @@ class Console:
             self._last = tel
             self._history.append(tel)
             self._frames = self.loop.last_frames
+        if self.health.ok != self._health_ok:
+            self._health_ok = self.health.ok
+            self._warn(self.calibration_hint() if not self._health_ok else self.health.message)
+            if self.recorder is not None:
+                self.recorder.event("calibration", "drifted" if not self._health_ok else "ok",
+                                    self.health.message, t_s=tel.t_s)
         if tel.event == "spot_lost":
             self._warn("spot lost: mirror held")
         elif tel.event == "heartbeat_lost":
-            self._warn("operator presence lost: laser standby, servo stopped")
+            self._warn("operator presence lost: laser standby" + (
+                "" if self.loop.enabled else ", servo stopped"))
         elif tel.event == "overrun":
             self._warn(f"servo loop late ({self.loop.last_overrun}): mirror held one step")
         self._record(tel)
@@ -253,6 +336,11 @@ class Console:
         if tel.laser != self._seen_laser:
             if rec is not None:
                 rec.event("laser", tel.laser, f"{self._seen_laser} -> {tel.laser}", t_s=tel.t_s)
+                if self._seen_laser == "emitting" and self.dose is not None:
+                    # The dose so far, at the end of each stroke (servo.report shows it).
+                    summary = self.dose.summary()
+                    rec.event("dose", "stroke", json.dumps(summary), t_s=tel.t_s)
+                    self._save_dose_map(summary)
             self._seen_laser = tel.laser
         if tel.faults != self._seen_faults:
             new = [f for f in self.loop.faults if f.code not in self._seen_faults]
@@ -288,10 +376,7 @@ class Console:
                 self._step_once(late_s)
             except Exception as exc:  # the loop must survive anything: latch, hold, report
                 log.exception("servo loop step failed; fault latched, mirror held")
-                try:
-                    self.loop.trip("internal_error", f"servo loop step failed: {exc!r}")
-                except Exception:
-                    self.bench.driver.hold()
+                self._fail_safe(f"servo loop step failed: {exc!r}")
             finally:
                 for fut, ok, value in answers:
                     (fut.set_result if ok else fut.set_exception)(value)
@@ -304,6 +389,17 @@ class Console:
             elif delay < -10 * period:  # fell behind: do not try to catch up in a burst
                 self.overruns += 1
                 next_t = now
+
+    def _fail_safe(self, message: str) -> None:
+        """Latch ``internal_error`` and make sure, whatever else raises, that the laser is
+        off and the mirror asked to hold; never raises (the loop thread must survive)."""
+        for action in (lambda: self.loop.trip("internal_error", message),
+                       lambda: self.bench.treatment.set_emission(False),
+                       self.bench.driver.hold):
+            try:
+                action()
+            except Exception:
+                log.exception("fail-safe action failed")
 
     def _run_commands(self, max_n: int = 16) -> list[tuple[Future, bool, Any]]:
         """Run up to ``max_n`` queued commands; returns (future, ok, result or exception)."""
@@ -323,28 +419,6 @@ class Console:
                 out.append((fut, False, exc))
         return out
 
-    def _run_frames(self) -> None:
-        interval = 1.0 / self.options.camera_fps
-        params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.options.jpeg_quality)]
-        t_next = time.perf_counter()
-        while not self._stop.is_set():
-            with self._lock:
-                frames = dict(self._frames)
-            jpeg = {}
-            for c, img in frames.items():
-                ok, buf = cv2.imencode(".jpg", img, params)
-                if ok:
-                    jpeg[c] = buf.tobytes()
-            with self._frames_cv:
-                self._jpeg = jpeg
-                self.frame_seq += 1
-                self._frames_cv.notify_all()
-            self._frame_rate.tick(time.perf_counter())
-            t_next += interval
-            time.sleep(max(0.0, t_next - time.perf_counter()))
-            if time.perf_counter() - t_next > 5 * interval:
-                t_next = time.perf_counter()
-
     # -- access from other threads -------------------------------------------------------------
     @property
     def loop_hz(self) -> float:
@@ -352,7 +426,7 @@ class Console:
 
     @property
     def fps(self) -> float:
-        return self._frame_rate.hz
+        return self.jpeg.hz
 
     def submit(self, fn: Callable[[], Any], *, timeout_s: float = 5.0) -> Any:
         """Run ``fn`` in the loop thread between two steps; returns its result or raises."""
@@ -370,16 +444,12 @@ class Console:
             raise CommandError(503, "the servo loop did not answer in time") from exc
 
     def latest_jpeg(self, camera: str) -> bytes | None:
-        with self._frames_cv:
-            return self._jpeg.get(camera)
+        return self.jpeg.latest(camera)
 
     def wait_jpeg(self, camera: str, after_seq: int, timeout_s: float = 1.0
                   ) -> tuple[int, bytes | None]:
         """Block until a frame newer than ``after_seq`` (for MJPEG streams)."""
-        with self._frames_cv:
-            self._frames_cv.wait_for(lambda: self.frame_seq > after_seq or self._stop.is_set(),
-                                     timeout=timeout_s)
-            return self.frame_seq, self._jpeg.get(camera)
+        return self.jpeg.wait(camera, after_seq, timeout_s)
 
     def latest_frames(self) -> dict[str, np.ndarray]:
         with self._lock:
@@ -406,6 +476,11 @@ class Console:
         last = self._last
         if last is not None and last.state == "spot_lost":
             out.insert(0, "spot lost: mirror held")
+        if not self.health.ok:  # stays shown while it lasts
+            out.insert(0, self.calibration_hint())
+        problem = self.recording_problem()
+        if problem is not None:
+            out.insert(0, problem + ": laser cannot be armed")
         return list(dict.fromkeys(out))
 
     def state(self) -> dict:
@@ -445,9 +520,139 @@ class Console:
             "faults": snap["faults"],
             "fire_conditions": snap["fire_conditions"],
             "zones": self.loop.zones.to_json(),
+            "presence": self.heartbeats.summary(),
+            "cameras": self.camera_health(),
+            "calibration_health": self.calibration_health(),
+            "dose": self.dose_summary(),
             "recording": None if self.recorder is None else {
-                "session": self.recorder.session_id, "dropped": self.recorder.dropped},
+                "session": self.recorder.session_id, "dropped": self.recorder.dropped,
+                "images": None if self.images is None else self.images.status(),
+                "problem": self.recording_problem()},
         }
+
+    # -- dose -------------------------------------------------------------------------------
+    def dose_summary(self) -> dict:
+        """Totals of :class:`servo.dose.DoseTracker` (``available`` false, with the reason,
+        when the calibration has no lengths)."""
+        if self.dose is None:
+            return {"available": False, "problem": self.dose_problem}
+        out = self.dose.summary()
+        out["available"] = True
+        if out["limit_reached"]:
+            out["problem"] = (f"fluence limit {out['max_fluence_j_cm2']:g} J/cm^2 reached "
+                              "at the spot: no emission there (move on, or raise the limit)")
+        return out
+
+    def _dose_map_writer(self, summary: dict) -> Callable[[], None]:
+        """What writes the map as it is now beside the session's images (``dose.npz``, for
+        the report's heat map): copied here (0.1 ms), compressed when called."""
+        m = self.dose.map
+        path = imagestore.session_dir(self.options.db_path, self.recorder.session_id) / \
+            "dose.npz"
+        F, origin = m.fluence_j_cm2.copy(), m.origin.copy()
+
+        def write() -> None:
+            try:
+                save_fluence(path, F, origin_mm=origin, cell_mm=m.cell_mm, summary=summary)
+            except OSError as exc:
+                self._warn(f"dose map not saved: {exc}")
+                log.warning("dose map not saved: %s", exc)
+
+        return write
+
+    def _save_dose_map(self, summary: dict) -> None:
+        """The map written in a thread of its own (at each stroke's end)."""
+        write = self._dose_map_writer(summary)
+        with self._lock:
+            if self._dose_writer is not None and self._dose_writer.is_alive():
+                return  # one at a time; the next stroke's end writes the newer map
+            self._dose_writer = threading.Thread(target=write, name="dose-map", daemon=True)
+            self._dose_writer.start()
+
+    def wait_dose_map(self, timeout_s: float = 5.0) -> None:
+        """Until the dose map of the last stroke is on disk (the report reads it)."""
+        w = self._dose_writer
+        if w is not None:
+            w.join(timeout=timeout_s)
+
+    def _dose_or_409(self) -> DoseTracker:
+        if self.dose is None:
+            raise CommandError(409, f"no dose: {self.dose_problem}")
+        return self.dose
+
+    def dose_map(self, *, stride: int = 4) -> dict:
+        """The fluence grid (``GET /api/dose``), read outside the loop thread (a copy: the
+        loop adds to a few cells per period; a half-added period only delays a display)."""
+        dose = self._dose_or_409()
+        out = self.dose_summary()
+        out["grid"] = dose.map.to_json(stride=stride)
+        return out
+
+    def dose_overlay_png(self, camera: str) -> bytes:
+        """The fluence as a heat map over ``camera``'s image: PNG, RGBA, the image's size."""
+        dose = self._dose_or_409()
+        if camera not in self.size_px:
+            raise CommandError(404, f"no camera {camera!r}")
+        rgba = fluence_overlay_rgba(dose, camera, self.size_px[camera])
+        ok, png = cv2.imencode(".png", cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
+        if not ok:
+            raise CommandError(500, "the dose overlay could not be encoded")
+        return png.tobytes()
+
+    def set_dose(self, changes: dict[str, Any]) -> dict:
+        """``PATCH /api/dose``: power, diameter, profile, limit (``None`` removes it). Checked
+        whole before anything changes."""
+        dose = self._dose_or_409()
+        for key in ("power_w", "spot_diameter_mm", "profile"):
+            if key in changes and changes[key] is None:
+                raise CommandError(422, f"{key} cannot be null (leave it out to keep it)")
+
+        def run() -> dict:
+            spot = dose.spot
+            try:
+                new = SpotModel(changes.get("power_w", spot.power_w),
+                                changes.get("spot_diameter_mm", spot.diameter_mm),
+                                changes.get("profile", spot.profile))
+                limit = changes.get("max_fluence_j_cm2", dose.map.max_fluence_j_cm2)
+                dose.set_limit(limit)
+            except ValueError as exc:
+                raise CommandError(422, str(exc)) from exc
+            dose.set_spot(new)
+            return self.dose_summary()
+
+        return self.submit(run)
+
+    def clear_dose(self) -> dict:
+        """``DELETE /api/dose``: zero the map (a new treatment area)."""
+        dose = self._dose_or_409()
+
+        def run() -> dict:
+            dose.clear()
+            return self.dose_summary()
+
+        return self.submit(run)
+
+    def calibration_hint(self) -> str:
+        """What the surgeon reads when the calibration drifted: the reason and the fix."""
+        return (f"{self.health.message}: python -m servo.calibrate --bench "
+                f"{self.opened.path}, then restart the console")
+
+    def calibration_health(self) -> dict:
+        """The runtime calibration check (:class:`servo.calhealth.CalibrationHealth`)."""
+        d = self.health.to_json()
+        d["hint"] = None if self.health.ok else self.calibration_hint()
+        return d
+
+    def camera_health(self) -> dict:
+        """Per camera: frames, dropped and late frames, last pair skew, frame age (ms)."""
+        ages = self.loop.frame_ages_s
+        out = {}
+        for c, st in self.bench.cameras.stats().items():
+            d = st.to_json()
+            age = ages.get(c)
+            d["age_ms"] = None if age is None else round(age * 1e3, 1)
+            out[c] = d
+        return out
 
     def safety_json(self) -> dict:
         """The interlock and fault thresholds in force (for /api/info and the recording)."""
@@ -456,74 +661,15 @@ class Console:
                 "fire_tolerance_px": s.fire_tolerance_px, "lost_frames": s.lost_frames,
                 "stale_frame_s": s.stale_frame_s, "overrun_s": s.overrun_s}
 
-    # -- commands (run in the loop thread through submit) --------------------------------------
-    def _check_camera(self, camera: str) -> None:
-        if camera not in MODE_CAMERAS[self.loop.config.mode]:
-            raise CommandError(409, f"camera {camera!r} is not used in "
-                                    f"{self.loop.config.mode} mode")
-
-    def _check_in_image(self, camera: str, uv: np.ndarray, what: str = "point") -> None:
-        w, h = self.size_px[camera]
-        if not (-0.5 <= uv[0] <= w - 0.5 and -0.5 <= uv[1] <= h - 0.5):
-            raise CommandError(422, f"{what} ({uv[0]:.1f}, {uv[1]:.1f}) is outside the "
-                                    f"{w}x{h} {camera} image")
-
-    def _other(self, camera: str) -> str:
-        return "right" if camera == "left" else "left"
-
-    def _F_pixels(self, lead: str) -> np.ndarray:
-        """F in pixels from ``lead`` to the other camera: ``p_other^T F p_lead = 0``."""
-        F = self.calibration.F_left_right
-        if F is None:
-            raise CommandError(409, "no left-right calibration: stereo targets unavailable")
-        return F if lead == "left" else F.T
-
-    def _resolve(self, camera: str, uv: np.ndarray, frames: dict[str, np.ndarray],
-                 *, label: str = "target") -> dict[str, np.ndarray]:
-        """Pixels per camera of the mode for a desired spot clicked in ``camera``; raises
-        409 when it cannot be placed there."""
-        if not _shows_tissue(frames[camera], uv):
-            raise CommandError(409, f"{label} is not visible: no tissue seen through the "
-                                    f"auxiliary mirror there in the {camera} image")
-        pixels = {camera: uv}
-        if self.loop.config.mode == "stereo":
-            other = self._other(camera)
-            m = match_along_epipolar(frames[camera], uv, frames[other], self._F_pixels(camera),
-                                     search_centre_px=uv,
-                                     search_half_px=self.options.match_search_px)
-            if m is None or m.score < self.options.match_min_score:
-                score = "none" if m is None else f"{m.score:.2f}"
-                raise CommandError(409, f"no stereo match for the {label} in the {other} "
-                                        f"image (correlation {score})")
-            if not _shows_tissue(frames[other], m.uv_px):
-                raise CommandError(409, f"{label} is not visible in the {other} image")
-            pixels[other] = m.uv_px
-        hit = self.loop.zone_violation(pixels)
-        if hit is not None:
-            raise CommandError(409, f"{label} lies in no-fire zone {hit[0].id} "
-                                    f"({hit[0].camera} image)")
-        self._check_reachable(pixels, label)
-        return pixels
-
-    def _check_reachable(self, pixels: dict[str, np.ndarray], label: str) -> None:
-        cal = self.calibration
-        K = {c: cal.cameras[c].K for c in pixels}
-        F = {c: cal.F(c) for c in pixels}
-        c_R_m = cal.cameras["left"].c_R_m if "left" in cal.cameras else None
-        z = beam_direction_for_targets(pixels, K, F, c_R_m)
-        q = mirror_angles_for(self.loop.kinematics, z)
-        limit = self.bench.driver.config.angle_limit_rad
-        if q is None or np.max(np.abs(q)) > limit:
-            need = "none" if q is None else f"{np.degrees(np.max(np.abs(q))):.2f} deg"
-            raise CommandError(409, f"{label} is not reachable by the beam through the mirror "
-                                    f"(mirror angle needed {need}, limit "
-                                    f"{np.degrees(limit):.2f} deg)")
-
-    def _goal_for(self, camera: str, pixels: dict[str, np.ndarray]) -> Goal:
-        if self.loop.config.mode == "stereo":
-            other = self._other(camera)
-            return LeadGoal(PointGoal(pixels), camera, other, self._F_pixels(camera))
-        return PointGoal(pixels)
+    # -- commands (planned in the caller's thread, installed in the loop thread) -----------
+    @contextmanager
+    def _planning(self) -> Iterator[None]:
+        """A :class:`servo.planning.PlanningError` as the command's HTTP answer (invalid:
+        422, refused: 409)."""
+        try:
+            yield
+        except PlanningError as exc:
+            raise CommandError(422 if exc.kind == "invalid" else 409, exc.reason) from exc
 
     @staticmethod
     def _targets_json(pixels: dict[str, np.ndarray]) -> dict:
@@ -549,13 +695,16 @@ class Console:
         calibration); only installing the goal runs in the loop thread.
         """
         mode = self.loop.config.mode
-        self._check_camera(camera)
-        uv = np.array([u, v], float)
-        self._check_in_image(camera, uv)
         if correct:
+            uv = np.array([u, v], float)
+            with self._planning():
+                self.planner.check_camera(camera, mode=mode)
+                self.planner.check_in_image(camera, uv)
             return self.submit(lambda: self._correct(camera, uv))
-        pixels = self._resolve(camera, uv, self.latest_frames())
-        self.submit(lambda: self._install(mode, [self._goal_for(camera, pixels)]))
+        with self._planning():
+            pixels, goal = self.planner.plan_target(camera, u, v, self.latest_frames(),
+                                                    mode=mode)
+        self.submit(lambda: self._install(mode, [goal]))
         return {"targets": self._targets_json(pixels), "lead": camera}
 
     def _correct(self, camera: str, uv: np.ndarray) -> dict:
@@ -567,107 +716,77 @@ class Console:
             raise CommandError(409, f"no matched target in the {camera} image to correct")
         pixels = dict(goal.inner.pixels)
         pixels[camera] = uv
-        self._check_reachable(pixels, "corrected target")
+        with self._planning():
+            self.planner.check_reachable(pixels, label="corrected target")
         goal.inner = PointGoal(pixels)
         return {"targets": self._targets_json(pixels), "lead": goal.lead}
-
-    def _validate_points(self, camera: str, points: Sequence[Sequence[float]], *,
-                         what: str = "point") -> np.ndarray:
-        """(N, 2) finite pixels inside ``camera``'s image, at most ``max_path_points``."""
-        pts = np.asarray(points, float)
-        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
-            raise CommandError(422, "points must be a non-empty list of [u, v] pairs")
-        if len(pts) > self.options.max_path_points:
-            raise CommandError(422, f"too many points ({len(pts)} > "
-                                    f"{self.options.max_path_points})")
-        if not np.all(np.isfinite(pts)):
-            raise CommandError(422, "points must be finite numbers")
-        for i, p in enumerate(pts):
-            self._check_in_image(camera, p, what=f"{what} {i}")
-        return pts
 
     def set_targets(self, camera: str, points: Sequence[Sequence[float]]) -> dict:
         """Targets visited in order (each when the one before is reached); all-or-nothing."""
         mode = self.loop.config.mode
-        self._check_camera(camera)
-        pts = self._validate_points(camera, points)
-        frames = self.latest_frames()
-        resolved = [self._resolve(camera, p, frames, label=f"target {i}")
-                    for i, p in enumerate(pts)]
-        self.submit(lambda: self._install(mode, [self._goal_for(camera, px) for px in resolved]))
+        with self._planning():
+            resolved, goals = self.planner.plan_targets(camera, points, self.latest_frames(),
+                                                        mode=mode)
+        self.submit(lambda: self._install(mode, goals))
         return {"targets": [self._targets_json(px) for px in resolved], "lead": camera}
 
     def plan_path(self, camera: str, points: Sequence[Sequence[float]], speed_px_s: float
                   ) -> tuple[dict[str, np.ndarray], float]:
         """Resample (every ``path_step_px``), check and match a drawn path; no side effect."""
-        self._check_camera(camera)
-        pts = self._validate_points(camera, points)
-        if len(pts) < 2:
-            raise CommandError(422, "a path needs at least 2 points")
-        if not (math.isfinite(speed_px_s) and 0 < speed_px_s <= self.options.max_speed_px_s):
-            raise CommandError(422, f"speed must be in (0, {self.options.max_speed_px_s}] px/s")
-        length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
-        if length > self.options.max_path_length_px:
-            # Matching costs ~0.5 ms per px of path in the request thread: keep it bounded.
-            raise CommandError(422, f"the path is too long ({length:.0f} px > "
-                                    f"{self.options.max_path_length_px:.0f} px)")
-        lead = resample_polyline(pts, self.options.path_step_px)
-        if len(lead) < 2:
-            raise CommandError(422, "the path has zero length")
-        frames = self.latest_frames()
-        paths = {camera: lead}
-        if self.loop.config.mode == "stereo":
-            other = self._other(camera)
-            # Match every few px (texture changes slowly) and interpolate between.
-            idx = np.unique(np.r_[np.arange(0, len(lead), 4), len(lead) - 1])
-            matched = []
-            for k in idx:
-                pix = self._resolve(camera, lead[k], frames, label=f"path point {k}")
-                matched.append(pix[other])
-            # The disparity varies smoothly along a path: a running median over the matched
-            # offsets rejects the odd wrong match before interpolating.
-            offsets = np.array(matched) - lead[idx]
-            offsets = _running_median(offsets, 5)
-            paths[other] = lead + np.column_stack(
-                [np.interp(np.arange(len(lead)), idx, offsets[:, j]) for j in range(2)])
-        else:
-            for k in range(0, len(lead), 4):
-                self._resolve(camera, lead[k], frames, label=f"path point {k}")
-        hit = self.loop.zone_violation(paths)
-        if hit is not None:
-            zone, i, _ = hit
-            raise CommandError(409, f"the path crosses no-fire zone {zone.id} ({zone.camera} "
-                                    f"image) at {paths[zone.camera][i].round(1).tolist()}")
-        return paths, float(speed_px_s)
+        with self._planning():
+            return self.planner.plan_path(camera, points, speed_px_s, self.latest_frames(),
+                                          mode=self.loop.config.mode)
 
     def set_path(self, camera: str, points: Sequence[Sequence[float]], *,
                  speed_px_s: float | None = None, speed_mm_s: float | None = None,
                  preview: bool = False) -> dict:
-        """Follow a drawn path at constant spot speed (first moves to its start)."""
-        if (speed_px_s is None) == (speed_mm_s is None):
-            raise CommandError(422, "give exactly one of speed_px_s and speed_mm_s")
-        speed = speed_px_s if speed_px_s is not None else speed_mm_s * \
-            self.options.nominal_px_per_mm
+        """Follow a drawn path at constant spot speed (first moves to its start): in px/s
+        in the image, or in mm/s on the tissue (each segment at its own px/mm)."""
+        with self._planning():
+            speed = self.planner.speed_px_s(
+                speed_px_s=speed_px_s, speed_mm_s=speed_mm_s, camera=camera,
+                at_px=points[0] if len(points) else None)
+        return self._follow(camera, points, float(speed), preview=preview,
+                            speed_mm_s=speed_mm_s)
 
+    def set_pattern(self, camera: str, *, preview: bool = False, **pattern: Any) -> dict:
+        """Scan a pattern (``kind``, ``center``, ``size_px | size_mm``, ``angle_deg``,
+        ``spacing_px``, ``passes``, ``sweep_deg``, ``polygon``, ``speed_px_s |
+        speed_mm_s``; :meth:`servo.planning.TargetPlanner.pattern_polyline`), followed like
+        a drawn path: refused whole if any part crosses a no-fire zone or leaves what the
+        cameras see and the beam reaches."""
+        with self._planning():
+            self.planner.check_camera(camera, mode=self.loop.config.mode)
+            points, speed = self.planner.pattern_polyline(camera=camera, **pattern)
+        out = self._follow(camera, points, speed, preview=preview,
+                           speed_mm_s=pattern.get("speed_mm_s"))
+        out["pattern"] = pattern["kind"]
+        return out
+
+    def _follow(self, camera: str, points: Sequence[Sequence[float]], speed_px_s: float, *,
+                preview: bool, speed_mm_s: float | None = None) -> dict:
         mode = self.loop.config.mode
-        paths, spd = self.plan_path(camera, points, float(speed))
-        length = float(np.sum(np.linalg.norm(np.diff(paths[camera], axis=0), axis=1)))
-        out = {"camera": camera, "speed_px_s": spd, "length_px": length,
-               "duration_s": length / spd, "preview": preview,
+        paths, spd = self.plan_path(camera, points, speed_px_s)
+        with self._planning():
+            goals = self.planner.path_goals(camera, paths, spd, mode=mode,
+                                            speed_mm_s=speed_mm_s)
+        path = goals[-1].inner if isinstance(goals[-1], LeadGoal) else goals[-1]
+        # The duration of the speed profile: slower than length / speed at corners and ends.
+        out = {"camera": camera, "speed_px_s": path.speed_px_s, "speed_mm_s": speed_mm_s,
+               "length_px": path.length_px,
+               "length_mm": self._length_mm(camera, paths, mode),
+               "duration_s": path.duration_s, "preview": preview,
                "paths": {c: p.round(3).tolist() for c, p in paths.items()}}
         if preview:
             return out
-        start = {c: p[0] for c, p in paths.items()}
-        path_goal = PathGoal(paths, spd, lead=camera, lookahead_s=1.0 / self.loop.config.gain)
-        if mode == "stereo":
-            other = self._other(camera)
-            F = self._F_pixels(camera)
-            goals: list[Goal] = [LeadGoal(PointGoal(start), camera, other, F),
-                                 LeadGoal(path_goal, camera, other, F)]
-        else:
-            goals = [PointGoal(start), path_goal]
         self.submit(lambda: self._install(mode, goals))
         return out
+
+    def _length_mm(self, camera: str, paths: dict, mode: str) -> float | None:
+        """A planned path's length on the tissue (None without metric stereo)."""
+        mm = self.planner.tissue_mm(paths, lead=camera, mode=mode)
+        return None if mm is None else round(float(np.sum(np.linalg.norm(
+            np.diff(mm, axis=0), axis=1))), 4)
 
     def start_servo(self) -> dict:
         return self.submit(lambda: (self.loop.start(), {"servo": self.loop.state})[1])
@@ -692,12 +811,17 @@ class Console:
         return self.submit(run)
 
     def arm(self) -> dict:
+        problem = self.recording_problem()
+        if problem is not None:
+            raise CommandError(409, f"cannot arm: {problem}")
         return self.submit(lambda: {"laser": self.loop.arm()})
 
     def disarm(self) -> dict:
         return self.submit(lambda: {"laser": self.loop.disarm()})
 
     def heartbeat(self, fire: bool) -> dict:
+        self.heartbeats.beat()  # on arrival, before the loop thread applies it
+
         def run() -> dict:
             self.loop.heartbeat(fire)
             return {"laser": self.loop.laser, "fire": fire}
@@ -708,6 +832,7 @@ class Console:
         period; motion started under it stops), without waiting for the timeout."""
         def run() -> None:
             self.loop.interlock.release_presence()
+        self.heartbeats.restart()
         self.submit(run)
 
     def recover(self) -> dict:
@@ -721,8 +846,9 @@ class Console:
         return {"zones": self.loop.zones.to_json()}
 
     def add_zone(self, camera: str, points: Sequence[Sequence[float]]) -> dict:
-        self._check_camera(camera)
-        pts = self._validate_points(camera, points, what="zone vertex")
+        with self._planning():
+            self.planner.check_camera(camera, mode=self.loop.config.mode)
+            pts = self.planner.validate_points(camera, points, what="zone vertex")
 
         def run() -> dict:
             try:

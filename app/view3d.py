@@ -32,8 +32,8 @@ import viser
 import viser.transforms as vtf
 
 from servo.geometry import reflect_directions, reflect_points
-from servo.rig import BeamTrace, Rig
-from servo.texture import tissue_texture
+from servo.sim.rig import BeamTrace, Rig
+from servo.sim.texture import tissue_texture
 
 __all__ = ["SCALE", "BenchView", "click_ray_to_tissue_point"]
 
@@ -60,6 +60,16 @@ _LASER_BADGE = {"standby": "standby (aiming beam dim)", "ready": "READY (aiming 
                 "emitting": "**EMITTING**"}
 _VIRTUAL_COLOUR = (230, 60, 230)  # magenta: clearly not a physical beam
 _SPOT_MARK_BGR = (0, 255, 255)  # yellow ring drawn on the thumbnails around detected spots
+# viser renders on demand: each change sent makes the browser draw frames for ~250 ms. On a
+# PC without a GPU (software WebGL) every frame costs the page's CPU, so only changes that
+# can be seen are sent: the beam when the mirror turned by more than this,
+_GEOMETRY_EPS_RAD = 2e-5  # (2e-5 rad: the spot moves ~2 um on the fold, far below a pixel)
+# the spot read-out at most this often,
+_TEXT_PERIOD_S = 0.5
+# and the camera thumbnails when a spot moved by this much (at most max_frame_hz), else
+# every _IDLE_FRAME_PERIOD_S so that the images stay live.
+_THUMB_MOVE_PX = 1.0
+_IDLE_FRAME_PERIOD_S = 2.0
 
 
 def click_ray_to_tissue_point(
@@ -132,7 +142,7 @@ def _dashes(a: np.ndarray, b: np.ndarray, n: int = 24, duty: float = 0.55) -> np
 
 def _spot_uv(value: Any) -> np.ndarray | None:
     """Pixel (2,) from whatever the console passes for a camera's spot: None, a sequence
-    ``(u, v)``, an object with ``uv_px`` (e.g. :class:`servo.rig.SpotView`), or a mapping
+    ``(u, v)``, an object with ``uv_px`` (e.g. :class:`servo.sim.rig.SpotView`), or a mapping
     with ``"uv_px"``/``"uv"``."""
     if value is None:
         return None
@@ -172,7 +182,7 @@ def _thumbnail(frame_bgr: np.ndarray, size: tuple[int, int], uv_px: np.ndarray |
 
 def _tissue_uv(rig: Rig, verts_mm: np.ndarray) -> np.ndarray:
     """Texture coordinates (V, 2) in trimesh's convention (v up; flipped on GLB export) that
-    reproduce :func:`servo.render.render_background`'s mapping of ``tissue_texture``."""
+    reproduce :func:`servo.sim.render.render_background`'s mapping of ``tissue_texture``."""
     hs, ht = rig.tissue.half_size_mm
     st = rig.tissue.texture_coords(verts_mm)
     return np.column_stack([(st[:, 0] + hs) / (2 * hs), 1.0 - (st[:, 1] + ht) / (2 * ht)])
@@ -187,7 +197,8 @@ class BenchView:
     host, port : where viser listens; ``port=0`` picks a free port (see :attr:`port`).
     on_target : called with a (3,) tissue point in world mm when the user clicks the tissue
         (or its virtual image) in 3D. Runs in viser's thread pool.
-    max_frame_hz : camera thumbnails are re-sent at most this often.
+    max_frame_hz : camera thumbnails are re-sent at most this often (while a spot moves;
+        every 2 s when nothing moves).
     """
 
     def __init__(
@@ -197,7 +208,7 @@ class BenchView:
         host: str = "127.0.0.1",
         port: int = 8080,
         on_target: Callable[[np.ndarray], None] | None = None,
-        max_frame_hz: float = 10.0,
+        max_frame_hz: float = 5.0,
     ) -> None:
         self.rig = rig
         self.on_target = on_target
@@ -205,6 +216,9 @@ class BenchView:
         self._closed = False
         self._frame_period_s = 1.0 / max_frame_hz if max_frame_hz > 0 else 0.0
         self._last_frame_s = -math.inf
+        self._frame_spots: dict[str, np.ndarray | None] = {}  # spots on the shown thumbnails
+        self._last_text_s = -math.inf
+        self.sent = {"geometry": 0, "text": 0, "frames": 0}  # changes sent (tests, bench)
         self._laser = ""
         self._warned_states: set[str] = set()
         self._angles: np.ndarray | None = None
@@ -406,17 +420,36 @@ class BenchView:
         with self._lock:
             if self._closed:
                 return
+            now = time.monotonic()
             with self.server.atomic():
-                if self._angles is None or not np.array_equal(q, self._angles):
+                if self._angles is None or np.max(np.abs(q - self._angles)) > _GEOMETRY_EPS_RAD:
                     self._update_geometry(q)
+                    self.sent["geometry"] += 1
                 if laser != self._laser:
                     self._update_laser(laser)
                 self._update_spot_text(spots)
-                self._refresh_status()
-                now = time.monotonic()
-                if frames and now - self._last_frame_s >= self._frame_period_s:
+                self._refresh_status(now)
+                if frames and self._frames_due(now, spots or {}):
                     self._last_frame_s = now
+                    self._frame_spots = {c: _spot_uv((spots or {}).get(c)) for c in frames}
                     self._update_frames(frames, spots or {})
+                    self.sent["frames"] += 1
+
+    def _frames_due(self, now: float, spots: dict) -> bool:
+        """New thumbnails: the first ones, then when a detected spot moved (or appeared or
+        vanished), at most ``max_frame_hz``; without motion every ``_IDLE_FRAME_PERIOD_S``."""
+        since = now - self._last_frame_s
+        if since >= _IDLE_FRAME_PERIOD_S:
+            return True
+        if since < self._frame_period_s:
+            return False
+        for c, shown in self._frame_spots.items():
+            uv = _spot_uv(spots.get(c))
+            if (uv is None) != (shown is None):
+                return True
+            if uv is not None and np.hypot(*(uv - shown)) > _THUMB_MOVE_PX:
+                return True
+        return False
 
     def close(self) -> None:
         """Stop the server and release the port; safe to call more than once."""
@@ -482,10 +515,17 @@ class BenchView:
             text = "  \n**Detected:** " + ", ".join(parts)
         self._spot_text = text
 
-    def _refresh_status(self) -> None:
+    def _refresh_status(self, now: float) -> None:
         content = self._beam_text + self._spot_text
-        if content != self.beam_md.content:  # the setter re-parses the markdown every time
+        if content == self.beam_md.content:  # the setter re-parses the markdown every time
+            return
+        # Noise moves the spot read-out by hundredths of a pixel every frame: that part at
+        # most 2 Hz; a change of the beam's text (the mirror turned) at once.
+        beam_changed = not self.beam_md.content.startswith(self._beam_text)
+        if beam_changed or now - self._last_text_s >= _TEXT_PERIOD_S:
+            self._last_text_s = now
             self.beam_md.content = content
+            self.sent["text"] += 1
 
     def _update_frames(self, frames: dict[str, np.ndarray], spots: dict) -> None:
         for name, frame in frames.items():

@@ -8,7 +8,8 @@ import numpy as np
 
 from .loop import Telemetry
 
-__all__ = ["decay_rate", "line_deviation_px", "summarise_run"]
+__all__ = ["cross_track_and_progress_px", "decay_rate", "line_deviation_px",
+           "path_tracking_stats", "summarise_run"]
 
 
 def line_deviation_px(traj_px: np.ndarray, start_px: np.ndarray, goal_px: np.ndarray) -> float:
@@ -62,10 +63,11 @@ def summarise_run(tel: Sequence[Telemetry], gain: float, *, camera: str = "left"
     }
 
 
-def distance_to_polyline_px(points_px: np.ndarray, path_px: np.ndarray
-                            ) -> tuple[np.ndarray, np.ndarray]:
-    """Distance (N,) of each point (N, 2) to a polyline (M, 2), and the arc length (N,) of its
-    closest point along the polyline."""
+def cross_track_and_progress_px(points_px: np.ndarray, path_px: np.ndarray
+                                ) -> tuple[np.ndarray, np.ndarray]:
+    """Cross-track distance (N,) of each point (N, 2) to a polyline (M, 2), and the progress:
+    the arc length (N,) of its closest point along the polyline (for one point's distance
+    alone see :func:`servo.goals.distance_to_polyline_px`)."""
     p = np.asarray(points_px, float)[:, None, :]
     a = np.asarray(path_px, float)[:-1][None]
     b = np.asarray(path_px, float)[1:][None]
@@ -89,7 +91,7 @@ def path_tracking_stats(t_s: np.ndarray, traj_px: np.ndarray, path_px: np.ndarra
     the path (away from the start and end transients).
     """
     t = np.asarray(t_s, float)
-    d, s = distance_to_polyline_px(traj_px, path_px)
+    d, s = cross_track_and_progress_px(traj_px, path_px)
     length = float(np.sum(np.linalg.norm(np.diff(path_px, axis=0), axis=1)))
     mid = (s > 0.1 * length) & (s < 0.9 * length)
     if mid.sum() < 5:

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from .geometry import skew
+from .stereo import MetricStereo, metric_stereo_from_scan
 
 __all__ = [
     "CameraCalibration",
@@ -139,6 +140,7 @@ class Calibration:
     cameras: dict[str, CameraCalibration]
     F_left_right: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    stereo: MetricStereo | None = None  # lengths in mm (servo.stereo); None: unknown
 
     def F(self, camera: str) -> np.ndarray:
         return self.cameras[camera].F
@@ -156,6 +158,7 @@ class Calibration:
             "cameras": {k: cam(v) for k, v in self.cameras.items()},
             "F_left_right": None if self.F_left_right is None else self.F_left_right.tolist(),
             "meta": self.meta,
+            "stereo": None if self.stereo is None else self.stereo.to_json(),
         }
 
     def save(self, path: str | Path) -> None:
@@ -176,7 +179,10 @@ class Calibration:
             if cams[name].F.shape != (3, 3) or cams[name].K.shape != (3, 3):
                 raise ValueError(f"calibration of camera {name!r} has malformed matrices")
         flr = data.get("F_left_right")
-        return cls(cams, None if flr is None else np.array(flr, float), data.get("meta", {}))
+        # Files written before metric stereo existed have no "stereo": lengths unknown.
+        st = data.get("stereo")
+        return cls(cams, None if flr is None else np.array(flr, float), data.get("meta", {}),
+                   None if st is None else MetricStereo.from_json(st))
 
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
@@ -236,6 +242,7 @@ def calibrate(
             n_points=int(ok.sum()), n_inliers=int(inl.sum()),
         )
     F_lr = None
+    stereo = None
     if {"left", "right"} <= set(cameras):
         both = [i for i in range(len(zs)) if uvs["left"][i] is not None
                 and uvs["right"][i] is not None]
@@ -243,5 +250,11 @@ def calibrate(
             pl = np.array([uvs["left"][i] for i in both], float)
             pr = np.array([uvs["right"][i] for i in both], float)
             F_lr, _ = cv2.findFundamentalMat(pl, pr, cv2.FM_8POINT)  # pr^T F pl = 0, pixels
+            offsets = np.repeat(np.asarray(target_offsets_mm, float), len(angles))[both]
+            try:
+                stereo = metric_stereo_from_scan(cameras["left"], cameras["right"], pl, pr,
+                                                 offsets)
+            except ValueError:
+                stereo = None  # servoing needs none of it; lengths stay unknown
     return Calibration(out, F_lr, {"target_offsets_mm": list(target_offsets_mm),
-                                   "n_directions": int(len(angles))})
+                                   "n_directions": int(len(angles))}, stereo)

@@ -38,6 +38,40 @@ and ``omega . m_z = 0``: a 3x3 linear system (eq. 34 is its closed form). The de
 motions come from the geodesic errors (eqs. 35-38, mu = 0):
 ``x_dot_c = -lambda x*_c x e_c = -lambda (x_c - (x_c . x*_c) x*_c)``.
 Only F_L, F_R and m_z enter: no pose, no depth, no auxiliary-mirror location.
+
+Tracking a moving desired point: velocity feed-forward
+------------------------------------------------------
+When the desired bearing moves, ``x*(t)`` with a known velocity ``x*_dot`` (tangent to the
+sphere at ``x*``; the loop gets it from the goal's pixel velocity ``p*_dot`` as ``x*_dot =
+(I - x* x*^T) K^-1 (p*_dot, 0) / |K^-1 (p*, 1)|``), a law that only closes on the error lags
+``|x*_dot| / lambda`` behind (10 px at 100 px/s and lambda = 10/s). Each law takes an optional
+``x*_dot`` and asks for the image motion
+
+    x_dot = x*_dot + (the law's feedback term),
+
+so the error ``e = x - x*`` obeys ``e_dot = -lambda e`` to first order whatever ``x*_dot``:
+the spot moves with the desired point and the error left is that of the feedback alone.
+
+- Stereo (eqs. 31-38): ``x_dot_c = x*_dot_c - lambda (x_c - (x_c . x*_c) x*_c)`` into the same
+  3x3 system. The system fixes omega from the components of ``x_dot_L``, ``x_dot_R`` across
+  their epipolar lines (``z^T F_c x_dot_c``); the components along them are what the tissue
+  depth imposes. They agree with the asked ones when the moving pair is epipolar-consistent
+  at every instant, i.e. ``(x*_L(t), x*_R(t))`` are the images of one moving tissue point.
+  :class:`servo.goals.PathGoal` keeps it so: the follower path is matched to the lead's
+  vertex by vertex and both desired points advance at the same fraction of each segment, so
+  they are the images of the same point of the segment (to the curvature of the segment's
+  image, negligible for vertices a few px apart); their velocities are the same fraction
+  per second of matched segments.
+- Mono geodesic: with ``x_dot = Omega x x``, ``Omega = c_R_m omega`` (module derivation
+  above), the least ``Omega`` giving the tangent motion ``v = lambda (x* - (x . x*) x) +
+  x*_dot`` is ``Omega = x x v = lambda e_geo + x x x*_dot``, hence
+  ``omega = m_R_c (lambda e_geo + x x x*_dot)``, its component along ``m_z`` removed.
+- Adaptive mono (Broyden): the feed-forward goes through the estimated Jacobian like the
+  feedback, ``m_z_dot = A^-1 B_x (lambda (x* - (x . x*) x) + x*_dot)``: the rotation model
+  is refined where the camera-pivot parallax makes it wrong, and a wrong feed-forward would
+  otherwise leave a lag proportional to the speed.
+- Linear laws (normalised coordinates ``s = (x1/x3, x2/x3)``): ``s_dot = s*_dot - lambda (s -
+  s*)`` with ``s*_dot = (x*_dot_12 - s* x*_dot_3) / x*_3``.
 """
 
 from __future__ import annotations
@@ -56,13 +90,19 @@ __all__ = [
 ]
 
 
-def _vec3(value: object, name: str) -> np.ndarray:
+def _array3(value: object, name: str) -> np.ndarray:
+    """``value`` as a float (3,) array; ValueError naming ``name`` otherwise."""
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be a numeric 3-vector") from exc
     if arr.shape != (3,):
         raise ValueError(f"{name} must have shape (3,), got {arr.shape}")
+    return arr
+
+
+def _vec3(value: object, name: str) -> np.ndarray:
+    arr = _array3(value, name)
     n = math.sqrt(arr[0] * arr[0] + arr[1] * arr[1] + arr[2] * arr[2])
     if not math.isfinite(n):
         raise ValueError(f"{name} must be finite")
@@ -115,6 +155,23 @@ def geodesic_error(x: np.ndarray, x_star: np.ndarray) -> np.ndarray:
     return _cross(x, x_star)
 
 
+def _rate(value: object, name: str) -> np.ndarray:
+    """An optional bearing velocity (3,) (the desired point's ``x*_dot``): zeros when None."""
+    if value is None:
+        return np.zeros(3)
+    arr = _array3(value, name)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return arr
+
+
+def _normalised_rate(x_star: np.ndarray, x_star_dot: np.ndarray) -> np.ndarray:
+    """``d/dt (x*_1 / x*_3, x*_2 / x*_3, 1)`` = (s*_dot, 0)."""
+    s = x_star / x_star[2]
+    return np.array([(x_star_dot[0] - s[0] * x_star_dot[2]) / x_star[2],
+                     (x_star_dot[1] - s[1] * x_star_dot[2]) / x_star[2], 0.0])
+
+
 def _remove_along(omega: np.ndarray, z: np.ndarray) -> np.ndarray:
     return omega - (omega @ z) * z
 
@@ -165,19 +222,24 @@ class MonoGeodesicLaw:
         self.c_R_m = R
         self.m_R_c = R.T.copy()
 
-    def omega(self, x: np.ndarray, x_star: np.ndarray, m_z: np.ndarray) -> np.ndarray:
+    def omega(self, x: np.ndarray, x_star: np.ndarray, m_z: np.ndarray,
+              x_star_dot: np.ndarray | None = None) -> np.ndarray:
         """Beam angular velocity (3,) in rad/s, mirror frame.
 
         Parameters
         ----------
         x, x_star : (3,) current and desired unit bearings of the spot, camera frame.
         m_z : (3,) unit beam direction, mirror frame.
+        x_star_dot : (3,) velocity of the desired bearing (1/s), fed forward; None: a fixed
+            desired point.
         """
         x = _image_bearing(x, "x")
         x_star = _image_bearing(x_star, "x_star")
         z = _vec3(m_z, "m_z")
-        omega = self.gain * (self.m_R_c @ geodesic_error(x, x_star))
-        return _remove_along(omega, z)
+        w = self.gain * geodesic_error(x, x_star)
+        if x_star_dot is not None:
+            w = w + _cross(x, _rate(x_star_dot, "x_star_dot"))
+        return _remove_along(self.m_R_c @ w, z)
 
 
 class _StereoLaw:
@@ -206,11 +268,14 @@ class StereoEpipolarLaw(_StereoLaw):
         x_left_star: np.ndarray,
         x_right_star: np.ndarray,
         m_z: np.ndarray,
+        x_left_star_dot: np.ndarray | None = None,
+        x_right_star_dot: np.ndarray | None = None,
     ) -> np.ndarray:
         """Beam angular velocity (3,) in rad/s in the mirror frame.
 
         The desired pair ``(x_left_star, x_right_star)`` must be epipolar-consistent (the two
-        images of one point), otherwise the two errors fight.
+        images of one point), otherwise the two errors fight; so must a moving pair with its
+        velocities ``x_*_star_dot`` (fed forward, see the module docstring).
         """
         xl = _image_bearing(x_left, "x_left")
         xr = _image_bearing(x_right, "x_right")
@@ -220,6 +285,10 @@ class StereoEpipolarLaw(_StereoLaw):
         lam = self.gain
         xdot_l = -lam * (xl - (xl @ xls) * xls)  # eq. (38), mu = 0
         xdot_r = -lam * (xr - (xr @ xrs) * xrs)
+        if x_left_star_dot is not None:
+            xdot_l = xdot_l + _rate(x_left_star_dot, "x_left_star_dot")
+        if x_right_star_dot is not None:
+            xdot_r = xdot_r + _rate(x_right_star_dot, "x_right_star_dot")
         return _solve_epipolar(z, self.F_left, xl, xdot_l, self.F_right, xr, xdot_r)
 
 
@@ -240,12 +309,15 @@ class MonoLinearLaw:
         self.gain = self._geo.gain
         self.c_R_m = self._geo.c_R_m
 
-    def omega(self, x: np.ndarray, x_star: np.ndarray, m_z: np.ndarray) -> np.ndarray:
+    def omega(self, x: np.ndarray, x_star: np.ndarray, m_z: np.ndarray,
+              x_star_dot: np.ndarray | None = None) -> np.ndarray:
         x = _image_bearing(x, "x")
         x_star = _image_bearing(x_star, "x_star")
         z = _vec3(m_z, "m_z")
         s = _normalised(x)
         s_dot = -self.gain * (s[:2] - _normalised(x_star)[:2])
+        if x_star_dot is not None:
+            s_dot = s_dot + _normalised_rate(x_star, _rate(x_star_dot, "x_star_dot"))[:2]
         x_n = s  # the interaction matrix is homogeneous of degree 0 in x: use x3 = 1
         L = np.array([[1.0, 0.0, -x_n[0]], [0.0, 1.0, -x_n[1]]]) @ np.array(
             [[0.0, x_n[2], -x_n[1]], [-x_n[2], 0.0, x_n[0]], [x_n[1], -x_n[0], 0.0]]
@@ -266,14 +338,22 @@ class StereoLinearLaw(_StereoLaw):
         x_left_star: np.ndarray,
         x_right_star: np.ndarray,
         m_z: np.ndarray,
+        x_left_star_dot: np.ndarray | None = None,
+        x_right_star_dot: np.ndarray | None = None,
     ) -> np.ndarray:
         sl = _normalised(_image_bearing(x_left, "x_left"))
         sr = _normalised(_image_bearing(x_right, "x_right"))
-        sls = _normalised(_image_bearing(x_left_star, "x_left_star"))
-        srs = _normalised(_image_bearing(x_right_star, "x_right_star"))
+        xls = _image_bearing(x_left_star, "x_left_star")
+        xrs = _image_bearing(x_right_star, "x_right_star")
+        sls, srs = _normalised(xls), _normalised(xrs)
         z = _vec3(m_z, "m_z")
         sdot_l = -self.gain * (sl - sls)  # third component is 0: s stays on the plane x3 = 1
         sdot_r = -self.gain * (sr - srs)
+        if x_left_star_dot is not None:
+            sdot_l = sdot_l + _normalised_rate(xls, _rate(x_left_star_dot, "x_left_star_dot"))
+        if x_right_star_dot is not None:
+            sdot_r = sdot_r + _normalised_rate(xrs, _rate(x_right_star_dot,
+                                                          "x_right_star_dot"))
         return _solve_epipolar(z, self.F_left, sl, sdot_l, self.F_right, sr, sdot_r)
 
 
@@ -316,7 +396,8 @@ class AdaptiveMonoGeodesicLaw:
         self.A: np.ndarray | None = None
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
 
-    def omega(self, x: np.ndarray, x_star: np.ndarray, m_z: np.ndarray) -> np.ndarray:
+    def omega(self, x: np.ndarray, x_star: np.ndarray, m_z: np.ndarray,
+              x_star_dot: np.ndarray | None = None) -> np.ndarray:
         x = _image_bearing(x, "x")
         x_star = _image_bearing(x_star, "x_star")
         z = _vec3(m_z, "m_z")
@@ -335,5 +416,7 @@ class AdaptiveMonoGeodesicLaw:
         if self._prev is None or np.linalg.norm(Bz @ (z - self._prev[1])) > self.min_step_rad:
             self._prev = (x, z)
         x_dot = self.gain * (x_star - (x @ x_star) * x)
+        if x_star_dot is not None:  # through the estimated Jacobian, like the feedback
+            x_dot = x_dot + _rate(x_star_dot, "x_star_dot")
         z_dot = Bz.T @ np.linalg.solve(self.A, Bx @ x_dot)
         return _cross(z, z_dot)

@@ -1,6 +1,6 @@
 """Sub-pixel detection and tracking of the laser aiming spot.
 
-The spot is a Gaussian-like blob (sigma ~1.2-5 px, possibly elliptical, often saturated in its
+The spot is a Gaussian-like blob (sigma ~1-8 px, possibly elliptical, often saturated in its
 core) in one channel of an 8-bit image: the green channel of a BGR frame by default, or the
 image itself for a grayscale frame.  Pixel convention (OpenCV's): (0, 0) is the *centre* of the
 top-left pixel, ``u`` is the column (x) and ``v`` the row (y).
@@ -35,6 +35,15 @@ Measurement (full resolution, in a small window around a candidate)
       the signal channel over the two others (white highlights).
     * The measurement is repeated once in a window centred on the estimate and sized from the
       spot (reaching where it fades into the noise) when the first window was not.
+Inputs
+    8-bit grey or BGR frames as they are; 16-bit and float frames with their full scale
+    (``white_level``), scaled to 0..255; raw Bayer frames with their pattern (``bayer``).
+    Anything else (another dtype, a (H, W, 2) or 1-D array, NaN or infinite values, values
+    above the full scale) raises a ValueError naming the problem.
+Exposure
+    Each spot reports its saturation (fraction of its pixels clipped) and contrast (peak
+    over the local background); :func:`exposure_advice` turns them into "saturated" or
+    "too_dim" with the figure, by the thresholds of :class:`DetectorConfig`.
 Tracking
     :meth:`SpotDetector.detect` first measures the spot where the track predicts it (last
     position plus last motion, window sized from the last spot), then runs the candidate
@@ -44,6 +53,7 @@ Tracking
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -52,89 +62,151 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-__all__ = ["Spot", "SpotDetector"]
+__all__ = ["DetectorConfig", "Spot", "SpotDetector", "exposure_advice"]
 
-# Width of the window border used to estimate the local background plane.
-_RING_PX = 2
-# Weight band of the centroid, as fractions of the background-subtracted peak.  hi stays well
-# below 1 so that a saturated plateau tilted by the illumination gradient is entirely clipped.
-# lo is lower for small spots: their sampled centroid is less biased with a wider support, and
-# the texture under them matters less (its effect grows as sigma^2).
-_LO_FRAC = 0.25
-_LO_FRAC_SMALL = 0.1
-_SMALL_SIGMA_PX = (1.5, 3.0)  # lo goes from _LO_FRAC_SMALL to _LO_FRAC over this range
-_HI_FRAC = 0.8
-# The band must also start clear of the noise, in background noise sigmas.
-_LO_NOISE_SIGMAS = 3.0
-# Minimum peak / background noise.
-_MIN_SNR = 5.0
-# The measurement window reaches where the spot falls to this level (grey levels), so that its
-# border is clear of the spot but as close as possible: texture under the spot that the border
-# plane does not follow grows with the window.  Bounded in sigmas along the major axis.
-_TAIL_LEVEL = 0.5
-_WINDOW_SIGMAS_MIN = 3.0
-_WINDOW_SIGMAS = 4.5
-# Peak search half size around a seed (px).
-_CORE_HALF_PX = 3
-# A first measurement this close to its window's centre and size is final (px): the border is
-# still clear of the spot and a second pass would not change the result measurably.
-_RECENTRE_TOLERANCE_PX = 1
-_RESIZE_TOLERANCE_PX = 3
-# ... and with a lower weight level this close (fraction of the peak).
-_LO_TOLERANCE = 0.08
-# Four border strips whose medians disagree with a plane by more than this many noise sigmas
-# (or grey levels) mean one strip is covered by something (a streak, a black region).
-_INCONSISTENT_SIGMAS = 3.0
-_INCONSISTENT_MIN = 2.0
-# A three-strip plane replaces the four-strip one when it fits the border this much better.
-_THREE_SIDE_GAIN = 0.7
-# Allowed excess of `_spread_ratio` over that of an unsaturated Gaussian (the largest for a
-# Gaussian: saturation makes it more compact); spots measure within +0.04, crossing
-# highlights ~+0.15.
-_SPREAD_MARGIN = 0.08
-# A blob more lopsided than this (`_skewness`) is made point-symmetric before weighting.
-_SYMMETRIZE_ABOVE = 0.12
-# Bound on `_skewness` (Spot.asymmetry): spots measure < 0.18 (sigma 1.2-5 px, up to 15x
-# saturated), up to ~0.3 when a vessel crosses a faint one; a spot merged with a highlight
-# measures 0.15-1.2, and above 0.3 its centroid is off by 0.5-12 px.
-_MAX_SKEWNESS = 0.3
-# Early colour gate on the peak pixel alone, as a fraction of min_channel_excess (lenient: a
-# saturated spot core with crosstalk is less pure than the spot as a whole).
-_PEAK_EXCESS_FRAC = 0.5
-# A channel at or above this level is taken as clipped (its colour is not measurable); the
-# early gate keeps clear of it (a strong spot's near-white core is noisy).
-_CLIPPED_LEVEL = 250
-_EARLY_CLIP_LEVEL = 230
-# Top-hat candidates start at this fraction of min_contrast, below the top-hat of a small spot
-# even after 2x decimation.
-_CANDIDATE_FRAC = 0.7
-# A candidate structure is zeroed down to this fraction of the candidate threshold, so that
-# its fringe does not come back as further candidates.
-_REGION_FRAC = 0.9
-# Largest candidate structure, in measurement window half sizes (a saturated spot at its
-# largest and most elongated spans ~1.2).
-_MAX_EXTENT_HALVES = 1.3
-# Candidate regions more elongated than this (times max_elongation) are not even measured.
-_PRESCREEN_ELONGATION_FACTOR = 1.5
-# Cheap check before measuring: contrast of a candidate's peak over the median of 8 points on
-# a square ring this far (search pixels) outside it, as a fraction of min_contrast.  It drops
-# the top-hat's false peaks beside dark vessels, where the opening underestimates the tissue.
-_PRECHECK_GAP_PX = 2
-_PRECHECK_FRAC = 0.5
-_DECIMATION = 2
-# A blob cut by its window is measured again in a larger one only if it fills this fraction
-# of its bounding box (an ellipse fills pi / 4).
-_COMPACT_FILL = 0.55
-# The thick part of a region: pixels at least this fraction as deep as its deepest one.
-_THICK_FRAC = 0.6
-# Candidates measured in a tracking window.
-_ROI_CANDIDATES = 3
-_MAD_TO_SIGMA = 1.4826
-# Pixels this dark are outside the aperture (lit tissue is far brighter, even in a vessel).
-_BLACK_LEVEL = 15.0
-_MAX_BLACK_FRAC = 0.05
+# OpenCV flood-fill flags (4-connected, fixed range; mask only / fill) and the MAD-to-sigma
+# factor of a normal distribution: not tuning parameters.
 _MASK_FLAGS = 4 | cv2.FLOODFILL_FIXED_RANGE | cv2.FLOODFILL_MASK_ONLY | (1 << 8)
 _FILL_FLAGS = 4 | cv2.FLOODFILL_FIXED_RANGE | (1 << 8)
+_MAD_TO_SIGMA = 1.4826
+_PUBLIC_OPTIONS = (
+    "min_contrast", "min_size_px", "max_size_px", "max_elongation", "min_channel_excess",
+    "roi_half_px", "max_candidates",
+)
+_BAYER = {"BG": cv2.COLOR_BayerBG2BGR, "GB": cv2.COLOR_BayerGB2BGR,
+          "RG": cv2.COLOR_BayerRG2BGR, "GR": cv2.COLOR_BayerGR2BGR}
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Every tuning parameter of :class:`SpotDetector`, in one frozen value.
+
+    Grey levels are on the 0-255 scale whatever the input depth (16-bit and float frames are
+    scaled to it by their ``white_level``).  The first group are the public options (also
+    accepted as keyword arguments of :class:`SpotDetector`); the rest are internal tunings.
+
+    Raises
+    ------
+    ValueError
+        If a public option is out of range; the message names it.
+    """
+
+    # ---- public options (see SpotDetector)
+    min_contrast: float = 40.0
+    min_size_px: float = 0.8
+    max_size_px: float = 6.0
+    max_elongation: float = 2.0
+    min_channel_excess: float = 0.3
+    roi_half_px: int = 32
+    max_candidates: int = 6
+    # ---- exposure advice (see exposure_advice)
+    # Advise "saturated" above this fraction of the spot's pixels clipped at full scale...
+    advise_max_saturation: float = 0.25
+    # ... and "too_dim" below this contrast (peak above the local background, over it).
+    advise_min_contrast: float = 0.25
+    # ---- measurement window
+    # Width of the window border used to estimate the local background plane.
+    ring_px: int = 2
+    # Weight band of the centroid, as fractions of the background-subtracted peak.  hi stays
+    # well below 1 so that a saturated plateau tilted by the illumination gradient is entirely
+    # clipped.  lo is lower for small spots: their sampled centroid is less biased with a wider
+    # support, and the texture under them matters less (its effect grows as sigma^2).
+    lo_frac: float = 0.25
+    lo_frac_small: float = 0.1
+    small_sigma_px: tuple[float, float] = (1.5, 3.0)  # lo goes from small to lo_frac over this
+    hi_frac: float = 0.8
+    # The band must also start clear of the noise, in background noise sigmas.
+    lo_noise_sigmas: float = 3.0
+    # Minimum peak / background noise.
+    min_snr: float = 5.0
+    # The measurement window reaches where the spot falls to this level (grey levels), so that
+    # its border is clear of the spot but as close as possible: texture under the spot that
+    # the border plane does not follow grows with the window.  Bounded in sigmas along the
+    # major axis.
+    tail_level: float = 0.5
+    window_sigmas_min: float = 3.0
+    window_sigmas: float = 4.5
+    # Peak search half size around a seed (px).
+    core_half_px: int = 3
+    # A first measurement this close to its window's centre and size is final (px), and with
+    # a lower weight level this close (fraction of the peak).
+    recentre_tolerance_px: int = 1
+    resize_tolerance_px: int = 3
+    lo_tolerance: float = 0.08
+    # Four border strips whose medians disagree with a plane by more than this many noise
+    # sigmas (or grey levels) mean one strip is covered by something (a streak, a black
+    # region); a three-strip plane replaces the four-strip one when it fits this much better.
+    inconsistent_sigmas: float = 3.0
+    inconsistent_min: float = 2.0
+    three_side_gain: float = 0.7
+    # ---- shape gates
+    # Allowed excess of the spread ratio over that of an unsaturated Gaussian (the largest for
+    # a Gaussian: saturation makes it more compact); spots measure within +0.04, crossing
+    # highlights ~+0.15.
+    spread_margin: float = 0.08
+    # A blob more lopsided than this (Spot.asymmetry) is made point-symmetric before weighting.
+    symmetrize_above: float = 0.12
+    # Bound on Spot.asymmetry: spots measure < 0.18 (sigma 1.2-5 px, up to 15x saturated), up
+    # to ~0.3 when a vessel crosses a faint one; a spot merged with a highlight measures
+    # 0.15-1.2, and above 0.3 its centroid is off by 0.5-12 px.
+    max_skewness: float = 0.3
+    # A blob cut by its window is measured again in a larger one only if it fills this
+    # fraction of its bounding box (an ellipse fills pi / 4).
+    compact_fill: float = 0.55
+    # The thick part of a region: pixels at least this fraction as deep as its deepest one.
+    thick_frac: float = 0.6
+    # ---- colour
+    # Early colour gate on the peak pixel alone, as a fraction of min_channel_excess (lenient:
+    # a saturated spot core with crosstalk is less pure than the spot as a whole).
+    peak_excess_frac: float = 0.5
+    # A channel at or above this level is taken as clipped (its colour is not measurable, and
+    # the pixel counts as saturated); the early gate keeps clear of it (a strong spot's
+    # near-white core is noisy).
+    clipped_level: float = 250.0
+    early_clip_level: float = 230.0
+    # Pixels this dark are outside the aperture (lit tissue is far brighter, even in a
+    # vessel); a window border with more than this fraction of them is rejected.
+    black_level: float = 15.0
+    max_black_frac: float = 0.05
+    # ---- candidates (full frame and ROI)
+    # Top-hat candidates start at this fraction of min_contrast, below the top-hat of a small
+    # spot even after decimation; a candidate structure is zeroed down to region_frac of
+    # that, so that its fringe does not come back as further candidates.
+    candidate_frac: float = 0.7
+    region_frac: float = 0.9
+    # Largest candidate structure, in measurement window half sizes (a saturated spot at its
+    # largest and most elongated spans ~1.2).
+    max_extent_halves: float = 1.3
+    # Candidate regions more elongated than this (times max_elongation) are not measured.
+    prescreen_elongation_factor: float = 1.5
+    # Cheap check before measuring: contrast of a candidate's peak over the median of 8 points
+    # on a square ring this far (search pixels) outside it, as a fraction of min_contrast.  It
+    # drops the top-hat's false peaks beside dark vessels.
+    precheck_gap_px: int = 2
+    precheck_frac: float = 0.5
+    # Full-frame candidates are searched on the signal decimated by this factor.
+    decimation: int = 2
+    # Candidates measured in a tracking window.
+    roi_candidates: int = 3
+
+    def __post_init__(self) -> None:
+        _check_real("min_contrast", self.min_contrast, low=1.0, high=255.0)
+        _check_real("min_size_px", self.min_size_px, low=0.3, high=50.0)
+        _check_real("max_size_px", self.max_size_px, low=self.min_size_px, high=50.0)
+        _check_real("max_elongation", self.max_elongation, low=1.0, high=100.0)
+        _check_real("min_channel_excess", self.min_channel_excess, low=0.0, high=0.99)
+        _check_int("roi_half_px", self.roi_half_px, low=4)
+        _check_int("max_candidates", self.max_candidates, low=1)
+        _check_real("advise_max_saturation", self.advise_max_saturation, low=0.0, high=1.0)
+        _check_real("advise_min_contrast", self.advise_min_contrast, low=0.0)
+        _check_int("ring_px", self.ring_px, low=1)
+        _check_int("decimation", self.decimation, low=1)
+        _check_int("core_half_px", self.core_half_px, low=1)
+        _check_int("roi_candidates", self.roi_candidates, low=1)
+        if not 0.0 < self.lo_frac_small <= self.lo_frac < self.hi_frac < 1.0:
+            raise ValueError("need 0 < lo_frac_small <= lo_frac < hi_frac < 1")
+
+
 
 
 @dataclass(frozen=True)
@@ -164,6 +236,18 @@ class Spot:
         Normalised third moment of the centroid weights: 0 for a point-symmetric spot.
     noise : float
         Robust standard deviation of the local background residual (grey levels).
+    background : float
+        Local background level under the spot (grey levels, 0-255 scale).
+    saturation : float
+        Fraction of the spot's pixels (its blob above the lower weight level) clipped at
+        the sensor's full scale (>= ``DetectorConfig.clipped_level``): 0 for an unsaturated
+        spot, towards 1 for a flat-topped one.
+    contrast : float
+        Peak above the local background, over the background (0.1: the spot is 10 % above
+        the tissue).
+
+    All grey levels are on the 0-255 scale, whatever the input depth (a 16-bit or float
+    frame is scaled by its ``white_level``).
     """
 
     u: float
@@ -177,6 +261,9 @@ class Spot:
     elongation: float = 1.0
     asymmetry: float = 0.0
     noise: float = 0.0
+    background: float = 0.0
+    saturation: float = 0.0
+    contrast: float = 0.0
 
     @property
     def sigma_major_px(self) -> float:
@@ -210,6 +297,18 @@ class SpotDetector:
     channel : int or None, optional
         Channel of a 3-channel (BGR) image holding the spot; None means green (1).  A 2D image
         is always used as is.
+    bayer : {"BG", "GB", "RG", "GR"} or None, optional
+        Frames are raw Bayer mosaics with this pattern (OpenCV's names: ``"BG"`` is decoded by
+        ``cv2.COLOR_BayerBG2BGR``, whose top-left 2x2 block is R G / G B); they are
+        demosaiced, then treated as BGR frames.  A raw frame cannot be told from a grey one,
+        so the pattern must be given.
+    white_level : float or None, optional
+        Full scale of 16-bit and float frames (e.g. 4095 for 12-bit data in uint16, 1.0 for
+        float frames in 0..1); required for them (it cannot be guessed), and must be None or
+        255 for 8-bit frames.  Such frames are scaled to 0..255, so every grey level in the
+        options and on :class:`Spot` is on that scale.
+    config : DetectorConfig, optional
+        Every tuning parameter; the keyword options below override its fields.
     min_contrast : float, optional
         Minimum peak above the local background (grey levels).
     min_size_px, max_size_px : float, optional
@@ -241,42 +340,68 @@ class SpotDetector:
         self,
         *,
         channel: int | None = None,
-        min_contrast: float = 40.0,
-        min_size_px: float = 0.8,
-        max_size_px: float = 6.0,
-        max_elongation: float = 2.0,
-        min_channel_excess: float = 0.3,
-        roi_half_px: int = 32,
-        max_candidates: int = 6,
+        bayer: str | None = None,
+        white_level: float | None = None,
+        config: DetectorConfig | None = None,
+        **options: float,
     ) -> None:
         if channel is not None and (_not_int(channel) or channel not in (0, 1, 2)):
             raise ValueError(f"channel must be None, 0, 1 or 2, got {channel!r}")
-        _check_real("min_contrast", min_contrast, low=1.0, high=255.0)
-        _check_real("min_size_px", min_size_px, low=0.3, high=50.0)
-        _check_real("max_size_px", max_size_px, low=min_size_px, high=50.0)
-        _check_real("max_elongation", max_elongation, low=1.0, high=100.0)
-        _check_real("min_channel_excess", min_channel_excess, low=0.0, high=0.99)
-        _check_int("roi_half_px", roi_half_px, low=4)
-        _check_int("max_candidates", max_candidates, low=1)
+        if bayer is not None and bayer not in _BAYER:
+            raise ValueError(f"bayer must be None or one of {sorted(_BAYER)}, got {bayer!r}")
+        if white_level is not None:
+            _check_real("white_level", white_level, low=1e-6)
+        if config is not None and not isinstance(config, DetectorConfig):
+            raise ValueError(f"config must be a DetectorConfig, got {type(config).__name__}")
+        unknown = sorted(set(options) - set(_PUBLIC_OPTIONS))
+        if unknown:
+            raise TypeError(f"unexpected keyword arguments {unknown}")
+        config = config or DetectorConfig()
+        if options:
+            config = dataclasses.replace(config, **options)
+        self.config = config
         self.channel = channel
-        self.min_contrast = float(min_contrast)
-        self.min_size_px = float(min_size_px)
-        self.max_size_px = float(max_size_px)
-        self.max_elongation = float(max_elongation)
-        self.min_channel_excess = float(min_channel_excess)
-        self.roi_half_px = int(roi_half_px)
-        self.max_candidates = int(max_candidates)
+        self.bayer = bayer
+        self.white_level = None if white_level is None else float(white_level)
         # The opening must flatten the largest spot: a square 3.5 sigma wide keeps < 5 % of it.
         side_full_px = _odd(math.ceil(3.5 * self.max_size_px))
-        side_dec_px = _odd(math.ceil(side_full_px / _DECIMATION))
+        side_dec_px = _odd(math.ceil(side_full_px / self.config.decimation))
         self._kernel_full = cv2.getStructuringElement(cv2.MORPH_RECT, (side_full_px,) * 2)
         self._kernel_dec = cv2.getStructuringElement(cv2.MORPH_RECT, (side_dec_px,) * 2)
         self._kernels: dict[int, np.ndarray] = {}
-        self._half_min_px = 2 * _RING_PX + 2
+        self._half_min_px = 2 * self.config.ring_px + 2
         major_px = self.max_size_px * math.sqrt(self.max_elongation)
-        self._half_max_px = math.ceil(_WINDOW_SIGMAS * major_px) + _RING_PX
+        self._half_max_px = math.ceil(self.config.window_sigmas * major_px) + self.config.ring_px
         self._last: Spot | None = None
         self._motion = (0.0, 0.0)  # last frame-to-frame displacement of the track (px)
+
+    @property
+    def min_contrast(self) -> float:
+        return self.config.min_contrast
+
+    @property
+    def min_size_px(self) -> float:
+        return self.config.min_size_px
+
+    @property
+    def max_size_px(self) -> float:
+        return self.config.max_size_px
+
+    @property
+    def max_elongation(self) -> float:
+        return self.config.max_elongation
+
+    @property
+    def min_channel_excess(self) -> float:
+        return self.config.min_channel_excess
+
+    @property
+    def roi_half_px(self) -> int:
+        return self.config.roi_half_px
+
+    @property
+    def max_candidates(self) -> int:
+        return self.config.max_candidates
 
     # ------------------------------------------------------------------ public API
 
@@ -301,7 +426,7 @@ class SpotDetector:
         Parameters
         ----------
         image : numpy.ndarray
-            (H, W) or (H, W, 3) uint8 image.
+            (H, W) or (H, W, 3) frame (see the class notes for depths and Bayer).
 
         Returns
         -------
@@ -311,7 +436,7 @@ class SpotDetector:
         Raises
         ------
         ValueError
-            If ``image`` is not a non-empty (H, W) or (H, W, 3) uint8 array.
+            If ``image`` is not a usable frame; the message names the problem.
         """
         signal, colour = self._prepare(image)
         spot = None
@@ -339,7 +464,7 @@ class SpotDetector:
         du, dv = self._motion
         u, v = round(last.u + du), round(last.v + dv)
         half = self._window_half(last.sigma_major_px, last.amplitude)
-        return self._refine(signal, colour, (u, v, half, _lo_frac(last.size_px)), [])
+        return self._refine(signal, colour, (u, v, half, _lo_frac(self.config, last.size_px)), [])
 
     def detect_full(self, image: np.ndarray) -> Spot | None:
         """Search the whole frame; does not read or change the tracking state.
@@ -347,7 +472,7 @@ class SpotDetector:
         Parameters
         ----------
         image : numpy.ndarray
-            (H, W) or (H, W, 3) uint8 image.
+            (H, W) or (H, W, 3) frame (see the class notes for depths and Bayer).
 
         Returns
         -------
@@ -357,12 +482,12 @@ class SpotDetector:
         Raises
         ------
         ValueError
-            If ``image`` is not a non-empty (H, W) or (H, W, 3) uint8 array.
+            If ``image`` is not a usable frame; the message names the problem.
         """
         signal, colour = self._prepare(image)
-        small, phase = _decimate(signal)
+        small, phase = _decimate(self.config, signal)
         tophat = cv2.morphologyEx(small, cv2.MORPH_TOPHAT, self._kernel_dec)
-        origin = (float(_DECIMATION), phase, phase)
+        origin = (float(self.config.decimation), phase, phase)
         return self._search(signal, colour, (small, tophat), origin, self.max_candidates)
 
     def detect_roi(
@@ -382,7 +507,7 @@ class SpotDetector:
         Parameters
         ----------
         image : numpy.ndarray
-            (H, W) or (H, W, 3) uint8 image.
+            (H, W) or (H, W, 3) frame (see the class notes for depths and Bayer).
         u_px, v_px : float
             Window centre (px, column and row).
         half_px : int, optional
@@ -445,7 +570,7 @@ class SpotDetector:
             colour,
             (crop, tophat),
             origin,
-            _ROI_CANDIDATES,
+            self.config.roi_candidates,
             first=True,
             window_half=window_half,
             size_px=size_px,
@@ -463,18 +588,13 @@ class SpotDetector:
     # ------------------------------------------------------------------ candidates
 
     def _prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Validate; return the signal channel (a view) and the colour image (or None)."""
-        if not isinstance(image, np.ndarray):
-            raise ValueError(f"image must be a numpy.ndarray, got {type(image).__name__}")
-        if image.dtype != np.uint8:
-            raise ValueError(f"image must have dtype uint8, got {image.dtype}")
-        if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
-            raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {image.shape}")
-        if image.shape[0] == 0 or image.shape[1] == 0:
-            raise ValueError(f"image must not be empty, got shape {image.shape}")
-        if not _row_major(image):
-            # OpenCV needs row-major pixels; views such as flips or transposes are copied.
-            image = np.ascontiguousarray(image)
+        """Validate; return the signal channel and the colour image (or None).
+
+        8-bit frames are used as they are (the signal is a view); 16-bit and float frames
+        are scaled to 0..255 float32 by ``white_level``; a raw Bayer frame is demosaiced.
+        Anything else is refused with a ValueError that names what is wrong.
+        """
+        image = _as_frame(image, self.bayer, self.white_level)
         if image.ndim == 2:
             colour = None
             signal = image
@@ -485,11 +605,11 @@ class SpotDetector:
 
     def _window_half(self, sigma_major_px: float, amplitude: float | None) -> int:
         """Measurement window half size for a spot (major-axis sigma, amplitude if known)."""
-        reach = _WINDOW_SIGMAS
-        if amplitude is not None and amplitude > _TAIL_LEVEL:
-            reach = math.sqrt(2.0 * math.log(amplitude / _TAIL_LEVEL))
-            reach = min(max(reach, _WINDOW_SIGMAS_MIN), _WINDOW_SIGMAS)
-        half = math.ceil(reach * sigma_major_px) + _RING_PX + 1
+        reach = self.config.window_sigmas
+        if amplitude is not None and amplitude > self.config.tail_level:
+            reach = math.sqrt(2.0 * math.log(amplitude / self.config.tail_level))
+            reach = min(max(reach, self.config.window_sigmas_min), self.config.window_sigmas)
+        half = math.ceil(reach * sigma_major_px) + self.config.ring_px + 1
         return _clip_int(half, self._half_min_px, self._half_max_px)
 
     def _search(
@@ -516,8 +636,8 @@ class SpotDetector:
         """
         base, tophat = search
         scale, x_off, y_off = origin
-        lo_frac = _LO_FRAC if size_px is None else _lo_frac(size_px)
-        threshold = _CANDIDATE_FRAC * self.min_contrast
+        lo_frac = self.config.lo_frac if size_px is None else _lo_frac(self.config, size_px)
+        threshold = self.config.candidate_frac * self.min_contrast
         best: Spot | None = None
         blobs: list[tuple[int, int, np.ndarray]] = []
         measured = 0
@@ -539,8 +659,8 @@ class SpotDetector:
             if half is None:
                 # An unsaturated core (half peak) is ~2.4 sigma wide, a saturated one wider
                 # (up to ~5 sigma): a first window of 3-5 sigma.
-                saturated = base.item(*peak_xy[::-1]) >= _CLIPPED_LEVEL
-                half = math.ceil((1.0 if saturated else 1.4) * scale * extent) + _RING_PX
+                saturated = base.item(*peak_xy[::-1]) >= self.config.clipped_level
+                half = math.ceil((1.0 if saturated else 1.4) * scale * extent) + self.config.ring_px
                 half = _clip_int(half, self._half_min_px, self._half_max_px)
             measured += 1
             spot = self._refine(signal, colour, (u, v, half, lo_frac), blobs)
@@ -575,7 +695,8 @@ class SpotDetector:
         x0, x1 = max(x - reach, 0), min(x + reach + 1, width)
         y0, y1 = max(y - reach, 0), min(y + reach + 1, height)
         sub = tophat[y0:y1, x0:x1]
-        low = min(_REGION_FRAC * _CANDIDATE_FRAC * self.min_contrast, 0.5 * peak)
+        cfg = self.config
+        low = min(cfg.region_frac * cfg.candidate_frac * self.min_contrast, 0.5 * peak)
         core = np.zeros((y1 - y0 + 2, x1 - x0 + 2), np.uint8)
         core_area, _, _, (kx, ky, kw, kh) = cv2.floodFill(
             sub, core, (x - x0, y - y0), 0, 0.5 * peak, 255, _MASK_FLAGS
@@ -588,22 +709,22 @@ class SpotDetector:
         fringe = np.zeros((near.shape[0] + 2, near.shape[1] + 2), np.uint8)
         start = (x - x0 - ex0, y - y0 - ey0)
         cv2.floodFill(near, fringe, start, 0, peak - low, 255, _FILL_FLAGS)
-        if extent * scale > _MAX_EXTENT_HALVES * self._half_max_px:
+        if extent * scale > self.config.max_extent_halves * self._half_max_px:
             return None
-        if _compact(region, core_area):
+        if _compact(self.config, region, core_area):
             tx, ty = 0.5 * (kw - 1), 0.5 * (kh - 1)
         else:
             # A spot touched by a highlight: the centre of the core's thickest part.
-            region, (tx, ty), extent = _thick_part(region, centroid=False)
+            region, (tx, ty), extent = _thick_part(self.config, region, centroid=False)
         cx, cy = x0 + kx + tx, y0 + ky + ty
         if not screen:
             return cx, cy, extent
-        gap = (extent + 1) // 2 + _PRECHECK_GAP_PX
+        gap = (extent + 1) // 2 + self.config.precheck_gap_px
         contrast = float(base[y, x]) - _ring_median(base, round(cx), round(cy), gap)
-        if contrast < _PRECHECK_FRAC * self.min_contrast:
+        if contrast < self.config.precheck_frac * self.min_contrast:
             return None
         if _region_elongation(cv2.moments(region, True)) > (
-            _PRESCREEN_ELONGATION_FACTOR * self.max_elongation
+            self.config.prescreen_elongation_factor * self.max_elongation
         ):
             return None
         return cx, cy, extent
@@ -628,15 +749,16 @@ class SpotDetector:
             return None
         u2, v2 = round(spot.u), round(spot.v)
         half2 = self._window_half(spot.sigma_major_px, spot.amplitude)
-        lo_frac2 = _lo_frac(spot.size_px)
-        centred = max(abs(u2 - u), abs(v2 - v)) <= _RECENTRE_TOLERANCE_PX
+        lo_frac2 = _lo_frac(self.config, spot.size_px)
+        centred = max(abs(u2 - u), abs(v2 - v)) <= self.config.recentre_tolerance_px
         same = (
-            abs(half2 - half) <= _RESIZE_TOLERANCE_PX and abs(lo_frac2 - lo_frac) <= _LO_TOLERANCE
+            abs(half2 - half) <= self.config.resize_tolerance_px
+            and abs(lo_frac2 - lo_frac) <= self.config.lo_tolerance
         )
         if not (centred and same):
             spot = self._measure_growing(signal, colour, (u2, v2, half2, lo_frac2), blobs)[0]
         # Judged on the final window only: an off-centre first window skews a faint spot.
-        if spot is None or spot.asymmetry > _MAX_SKEWNESS:
+        if spot is None or spot.asymmetry > self.config.max_skewness:
             return None  # lopsided: the spot merges with a highlight
         return spot
 
@@ -653,7 +775,7 @@ class SpotDetector:
         """
         u, v, half, lo_frac = window
         spot, touched = self._measure(signal, colour, window, blobs)
-        if touched and half < self._half_max_px and _compact(blobs[-1][2]):
+        if touched and half < self._half_max_px and _compact(self.config, blobs[-1][2]):
             half = min(2 * half, self._half_max_px)
             spot, _ = self._measure(signal, colour, (u, v, half, lo_frac), blobs)
         return spot, half
@@ -675,16 +797,17 @@ class SpotDetector:
         height, width = signal.shape
         x0, x1 = max(u - half, 0), min(u + half + 1, width)
         y0, y1 = max(v - half, 0), min(v + half + 1, height)
-        if x1 - x0 < 2 * _RING_PX + 3 or y1 - y0 < 2 * _RING_PX + 3:
+        if x1 - x0 < 2 * self.config.ring_px + 3 or y1 - y0 < 2 * self.config.ring_px + 3:
             return None, False
         s = signal[y0:y1, x0:x1].astype(np.float32, order="C")
         rows, cols = s.shape
-        geometry = _geometry(rows, cols)
-        noise = _subtract_background(s, geometry)
-        if noise is None:
+        geometry = _geometry(rows, cols, self.config.ring_px)
+        background = _subtract_background(self.config, s, geometry)
+        if background is None:
             return None, False
-        peak, px, py = _core_peak(s, u - x0, v - y0)
-        if peak < self.min_contrast or peak < _MIN_SNR * noise:
+        noise, level = background
+        peak, px, py = _core_peak(self.config, s, u - x0, v - y0)
+        if peak < self.min_contrast or peak < self.config.min_snr * noise:
             return None, False
         check_colour = colour is not None and self.min_channel_excess > 0.0
         if check_colour:
@@ -692,24 +815,25 @@ class SpotDetector:
             others = self._other_backgrounds(block, geometry)
             if self._white_peak(block, others, (px, py), peak):
                 return None, False  # cheap early exit for most white highlights
-        lo = max(lo_frac * peak, _LO_NOISE_SIGMAS * noise)
-        hi = _HI_FRAC * peak
+        lo = max(lo_frac * peak, self.config.lo_noise_sigmas * noise)
+        hi = self.config.hi_frac * peak
         blob, area, box = _low_blob(s, (px, py), peak, lo)
-        weighted = None if _touches(box, s.shape) else _clipped(s, blob, box, lo, hi)
+        weighted = None if _touches(self.config, box, s.shape) else _clipped(s, blob, box, lo, hi)
         asymmetry = math.inf if weighted is None else _skewness(weighted[3])
-        if asymmetry > _SYMMETRIZE_ABOVE:
+        if asymmetry > self.config.symmetrize_above:
             # Something touches the spot on one side (or runs off the window): keep the
             # point-symmetric part of the blob only.
-            blob, area, box = _symmetrized(s, blob, (px, py), peak)
+            blob, area, box = _symmetrized(self.config, s, blob, (px, py), peak)
             if area == 0:
                 return None, False
-            weighted = None if _touches(box, s.shape) else _clipped(s, blob, box, lo, hi)
+            touches = _touches(self.config, box, s.shape)
+            weighted = None if touches else _clipped(s, blob, box, lo, hi)
             asymmetry = math.inf if weighted is None else _skewness(weighted[3])
         bx, by, bw, bh = box
         blobs.append((x0 + bx, y0 + by, blob[by : by + bh, bx : bx + bw]))
         if weighted is None:
             return None, True  # not isolated, or the window is too small
-        weights, s_blob, m = weighted[0], weighted[1], weighted[3]
+        weights, s_blob, inside, m = weighted
         mass = m["m00"]
         if mass <= 0.0:
             return None, False
@@ -721,11 +845,12 @@ class SpotDetector:
         size = math.sqrt(sigma2)
         if not self.min_size_px <= size <= self.max_size_px or elongation > self.max_elongation:
             return None, False
-        if _spread_ratio(m, lo, hi) > _gaussian_spread_ratio(lo / peak, hi / peak) + _SPREAD_MARGIN:
+        limit = _gaussian_spread_ratio(lo / peak, hi / peak) + self.config.spread_margin
+        if _spread_ratio(m, lo, hi) > limit:
             return None, False
         purity = 1.0
         if check_colour:
-            excess = _channel_excess(block, others, (bx, by, bw, bh), weights, s_blob)
+            excess = _channel_excess(self.config, block, others, (bx, by, bw, bh), weights, s_blob)
             if excess < self.min_channel_excess:
                 return None, False
             purity = min(1.0, excess / (2.0 * self.min_channel_excess))
@@ -741,13 +866,26 @@ class SpotDetector:
             elongation=elongation,
             asymmetry=asymmetry,
             noise=noise,
+            background=level,
+            saturation=self._saturation(signal, (x0 + bx, y0 + by), inside, area),
+            contrast=peak / max(level, 1.0),
         )
         return spot, False
+
+    def _saturation(
+        self, signal: np.ndarray, origin: tuple[int, int], inside: np.ndarray, area: int
+    ) -> float:
+        """Fraction of the blob's pixels at or above the clipping level in the raw signal."""
+        x, y = origin
+        rows, cols = inside.shape
+        raw = signal[y : y + rows, x : x + cols]
+        clipped = np.count_nonzero((raw >= self.config.clipped_level) & (inside > 0))
+        return float(clipped) / max(area, 1)
 
     def _confidence(self, peak: float, noise: float, elongation: float) -> float:
         """Product of contrast, SNR and roundness scores, each 1 for an ideal spot."""
         contrast = 1.0 - math.exp(-peak / self.min_contrast)
-        snr = 1.0 - math.exp(-peak / (4.0 * _MIN_SNR * max(noise, 0.5)))
+        snr = 1.0 - math.exp(-peak / (4.0 * self.config.min_snr * max(noise, 0.5)))
         roundness = 1.0
         if self.max_elongation > 1.0:
             roundness = 1.0 - ((elongation - 1.0) / (self.max_elongation - 1.0)) ** 2
@@ -768,10 +906,10 @@ class SpotDetector:
         rest = -math.inf
         for channel, level in others:
             value = block.item(py, px, channel)
-            if value >= _EARLY_CLIP_LEVEL:
+            if value >= self.config.early_clip_level:
                 return False
             rest = max(rest, value - level)
-        return peak - rest < _PEAK_EXCESS_FRAC * self.min_channel_excess * peak
+        return peak - rest < self.config.peak_excess_frac * self.min_channel_excess * peak
 
     def _other_backgrounds(
         self, block: np.ndarray, geometry: _Geometry
@@ -783,10 +921,32 @@ class SpotDetector:
         return (first, means[first]), (second, means[second])
 
 
+
+def exposure_advice(
+    spot: Spot | None, config: DetectorConfig | None = None
+) -> tuple[str, float] | None:
+    """Whether the camera exposure (or the aiming beam's power) should change.
+
+    Returns ``("saturated", fraction)`` when more than ``config.advise_max_saturation`` of
+    the spot's pixels are clipped (the figure is that fraction), ``("too_dim", contrast)``
+    when its contrast (peak above the background, over the background) is below
+    ``config.advise_min_contrast``, else None (also for no spot).  A saturated spot is still
+    measured without bias, but its size and amplitude are extrapolated and a larger one
+    risks merging with highlights; a dim one is noisier.
+    """
+    if spot is None:
+        return None
+    config = config or DetectorConfig()
+    if spot.saturation > config.advise_max_saturation:
+        return "saturated", float(spot.saturation)
+    if spot.contrast < config.advise_min_contrast:
+        return "too_dim", float(spot.contrast)
+    return None
+
 # ---------------------------------------------------------------------- helpers
 
 
-def _channel_excess(
+def _channel_excess(cfg: DetectorConfig,
     block: np.ndarray,
     others: tuple[tuple[int, float], tuple[int, float]],
     box: tuple[int, int, int, int],
@@ -805,11 +965,80 @@ def _channel_excess(
     crop = block[y : y + height, x : x + width]
     raw_1, raw_2 = crop[:, :, first], crop[:, :, second]
     rest = np.maximum(raw_1 - np.float32(level_1), raw_2 - np.float32(level_2))
-    usable = weights * (np.maximum(raw_1, raw_2) < _CLIPPED_LEVEL)
+    usable = weights * (np.maximum(raw_1, raw_2) < cfg.clipped_level)
     total = float(np.vdot(usable, s_blob))
     if total <= 0.0:
         return 0.0
     return 1.0 - float(np.vdot(usable, rest)) / total
+
+
+_INT_DEPTHS = {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}
+_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def _as_frame(image: object, bayer: str | None, white_level: float | None) -> np.ndarray:
+    """A validated (H, W) or (H, W, 3) frame: uint8, or float32 scaled to 0..255.
+
+    Raises ValueError naming the problem: not an array, a dtype other than uint8, uint16,
+    float32 or float64, a 16-bit or float frame without ``white_level`` (its full scale
+    cannot be guessed: 12-bit data in 16 bits, float in 0..1 or 0..255), values above
+    ``white_level`` (a wrong full scale), NaN or infinite values, a shape other than
+    (H, W), (H, W, 1) or (H, W, 3) (raw Bayer: (H, W) only), an empty or too small frame.
+    """
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image must be a numpy.ndarray, got {type(image).__name__}")
+    dtype = image.dtype
+    if dtype not in _INT_DEPTHS and dtype not in _FLOATS:
+        raise ValueError(f"image must have dtype uint8, uint16, float32 or float64, got {dtype}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+        raise ValueError(
+            f"image must be (H, W), (H, W, 1) or (H, W, 3), got shape {image.shape}"
+        )
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise ValueError(f"image must not be empty, got shape {image.shape}")
+    if bayer is not None and image.ndim != 2:
+        raise ValueError(f"image must be a 2-D raw frame with bayer={bayer!r}, got shape "
+                         f"{image.shape}")
+    if dtype == np.uint8:
+        if white_level not in (None, 255.0):
+            raise ValueError(f"image is uint8 but white_level is {white_level} (must be 255)")
+    elif white_level is None:
+        hint = "4095 for 12-bit data" if dtype == np.uint16 else "1.0 for a 0..1 frame"
+        raise ValueError(
+            f"image has dtype {dtype}: pass SpotDetector(white_level=...), its full scale "
+            f"(e.g. {hint})"
+        )
+    if dtype in _FLOATS:
+        lowest, highest = cv2.minMaxLoc(image.reshape(image.shape[0], -1))[:2]
+        if not (math.isfinite(lowest) and math.isfinite(highest)):
+            raise ValueError("image contains NaN or infinite values")
+        if np.isnan(image).any():  # minMaxLoc skips NaN
+            raise ValueError("image contains NaN or infinite values")
+    elif dtype != np.uint8:
+        highest = float(image.max())
+    if dtype != np.uint8 and highest > 1.0001 * white_level:
+        raise ValueError(
+            f"image has values up to {highest:g}, above white_level={white_level:g}: "
+            "wrong full scale?"
+        )
+    if bayer is not None:
+        if min(image.shape) < 2:
+            raise ValueError(f"image is too small for a Bayer mosaic: shape {image.shape}")
+        raw = image
+        if dtype in _FLOATS:  # OpenCV demosaics 8- and 16-bit data only
+            raw = np.rint(np.clip(image, 0.0, None) * (65535.0 / white_level)).astype(np.uint16)
+            white_level = 65535.0
+        image = cv2.cvtColor(np.ascontiguousarray(raw), _BAYER[bayer])
+        dtype = image.dtype
+    if dtype != np.uint8:
+        scaled = np.asarray(image, np.float32) * np.float32(255.0 / white_level)
+        return np.clip(scaled, 0.0, 255.0, out=scaled)
+    if not _row_major(image):
+        # OpenCV needs row-major pixels; views such as flips or transposes are copied.
+        image = np.ascontiguousarray(image)
+    return image
 
 
 def _row_major(image: np.ndarray) -> bool:
@@ -857,7 +1086,7 @@ def _covers(blob: tuple[int, int, np.ndarray], u: int, v: int, margin_px: int = 
     return bool(mask[y_lo : y + margin_px + 1, x_lo : x + margin_px + 1].any())
 
 
-def _compact(mask: np.ndarray, area: int | None = None) -> bool:
+def _compact(cfg: DetectorConfig, mask: np.ndarray, area: int | None = None) -> bool:
     """Whether a blob mask (over its bounding box) could be a spot, possibly cut by a window.
 
     A spot's blob is an ellipse (fills ~80 % of its box, axis ratio <= 2 or so, more when the
@@ -867,22 +1096,22 @@ def _compact(mask: np.ndarray, area: int | None = None) -> bool:
     if max(rows, cols) > 2 * min(rows, cols) + 2:
         return False
     count = np.count_nonzero(mask) if area is None else area
-    return count >= _COMPACT_FILL * rows * cols
+    return count >= cfg.compact_fill * rows * cols
 
 
-def _thick_part(
+def _thick_part(cfg: DetectorConfig,
     mask: np.ndarray, *, centroid: bool = True
 ) -> tuple[np.ndarray, tuple[float, float], int]:
     """The thickest part of a binary region: its mask, its centre and its extent (px).
 
-    Pixels at least `_THICK_FRAC` as deep inside the region as the deepest one: the disc of
+    Pixels at least `cfg.thick_frac` as deep inside the region as the deepest one: the disc of
     a spot, without a thin highlight attached to it.  The centre is that part's centroid, or
     (``centroid=False``, cheaper) the deepest pixel.
     """
     padded = cv2.copyMakeBorder(mask, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     depth = cv2.distanceTransform(padded, cv2.DIST_L2, 3)[1:-1, 1:-1]
     _, deepest, _, (dx, dy) = cv2.minMaxLoc(depth)
-    thick = (depth >= _THICK_FRAC * deepest).astype(np.uint8)
+    thick = (depth >= cfg.thick_frac * deepest).astype(np.uint8)
     centre = (float(dx), float(dy))
     if centroid:
         m = cv2.moments(thick, True)
@@ -890,7 +1119,7 @@ def _thick_part(
     return thick, centre, max(1, round(2.0 * deepest))
 
 
-def _decimate(signal: np.ndarray) -> tuple[np.ndarray, float]:
+def _decimate(cfg: DetectorConfig, signal: np.ndarray) -> tuple[np.ndarray, float]:
     """2x-decimated contiguous copy of the signal, and the full-res coordinate of pixel 0.
 
     A contiguous 2D image is box-averaged (cheap in OpenCV, halves the noise); a colour
@@ -898,10 +1127,10 @@ def _decimate(signal: np.ndarray) -> tuple[np.ndarray, float]:
     extracting it from the whole frame.
     """
     height, width = signal.shape
-    size = (width // _DECIMATION, height // _DECIMATION)
+    size = (width // cfg.decimation, height // cfg.decimation)
     if signal.flags.c_contiguous and min(size) > 0:
         return cv2.resize(signal, size, interpolation=cv2.INTER_AREA), 0.5
-    return np.ascontiguousarray(signal[::_DECIMATION, ::_DECIMATION]), 0.0
+    return np.ascontiguousarray(signal[::cfg.decimation, ::cfg.decimation]), 0.0
 
 
 def _region_elongation(moments: dict[str, float]) -> float:
@@ -938,8 +1167,7 @@ def _ring_median(image: np.ndarray, cx: int, cy: int, gap: int) -> float:
 
 
 @lru_cache(maxsize=512)
-def _geometry(rows: int, cols: int) -> _Geometry:
-    r = _RING_PX
+def _geometry(rows: int, cols: int, r: int) -> _Geometry:
     index = np.arange(rows * cols).reshape(rows, cols)
     strips_tb = np.stack((index[:r, r:-r].ravel(), index[-r:, r:-r].ravel()))
     strips_lr = np.stack((index[r:-r, :r].ravel(), index[r:-r, -r:].ravel()))
@@ -972,8 +1200,10 @@ def _median_rows(a: np.ndarray) -> list[float]:
     return np.partition(a, mid, axis=1)[:, mid].tolist()
 
 
-def _subtract_background(s: np.ndarray, geometry: _Geometry) -> float | None:
-    """Subtract the border plane from the window ``s`` in place; return the noise sigma.
+def _subtract_background(
+    cfg: DetectorConfig, s: np.ndarray, geometry: _Geometry
+) -> tuple[float, float] | None:
+    """Subtract the border plane from ``s`` in place; return (noise sigma, level at centre).
 
     None (and ``s`` unchanged) when too much of the border is black: the window overlaps the
     region outside the aperture, where no plane describes the background.
@@ -991,13 +1221,13 @@ def _subtract_background(s: np.ndarray, geometry: _Geometry) -> float | None:
         top, bottom = _median_rows(flat[geometry.strips_tb])
         left, right = _median_rows(flat[geometry.strips_lr])
     ring = flat[geometry.ring]
-    if float(ring.min()) <= _BLACK_LEVEL:
+    if float(ring.min()) <= cfg.black_level:
         # A corner grazing the aperture edge is harmless (medians); more is not.
-        if np.count_nonzero(ring <= _BLACK_LEVEL) > _MAX_BLACK_FRAC * ring.size:
+        if np.count_nonzero(ring <= cfg.black_level) > cfg.max_black_frac * ring.size:
             return None
     inconsistency = 0.5 * abs(top + bottom - left - right)
-    if inconsistency > _INCONSISTENT_MIN:
-        level, slope_x, slope_y, spread = _robust_plane(
+    if inconsistency > cfg.inconsistent_min:
+        level, slope_x, slope_y, spread = _robust_plane(cfg,
             ring, geometry, (top, bottom, left, right), inconsistency
         )
     else:
@@ -1008,10 +1238,10 @@ def _subtract_background(s: np.ndarray, geometry: _Geometry) -> float | None:
         mid = residual.size // 2
         spread = float(np.partition(residual, mid)[mid])
     s -= np.add.outer(slope_y * geometry.dy + level, slope_x * geometry.dx)
-    return _MAD_TO_SIGMA * spread
+    return _MAD_TO_SIGMA * spread, level
 
 
-def _robust_plane(
+def _robust_plane(cfg: DetectorConfig,
     ring: np.ndarray,
     geometry: _Geometry,
     medians: tuple[float, float, float, float],
@@ -1027,9 +1257,9 @@ def _robust_plane(
     mid = residual.shape[1] // 2
     spread = np.partition(residual, mid, axis=1)[:, mid]
     pick = 0
-    if inconsistency > _INCONSISTENT_SIGMAS * _MAD_TO_SIGMA * spread[0]:
+    if inconsistency > cfg.inconsistent_sigmas * _MAD_TO_SIGMA * spread[0]:
         best = int(np.argmin(spread[1:])) + 1
-        if spread[best] < _THREE_SIDE_GAIN * spread[0]:
+        if spread[best] < cfg.three_side_gain * spread[0]:
             pick = best
     level, slope_x, slope_y = planes[pick].tolist()
     return level, slope_x, slope_y, float(spread[pick])
@@ -1067,11 +1297,11 @@ def _low_blob(
     return mask[1:-1, 1:-1], area, box
 
 
-def _touches(box: tuple[int, int, int, int], shape: tuple[int, int]) -> bool:
+def _touches(cfg: DetectorConfig, box: tuple[int, int, int, int], shape: tuple[int, int]) -> bool:
     """Whether a box reaches the border strips of a window of this shape."""
     x, y, width, height = box
     rows, cols = shape
-    r = _RING_PX
+    r = cfg.ring_px
     return x < r or y < r or x + width > cols - r or y + height > rows - r
 
 
@@ -1088,7 +1318,7 @@ def _clipped(
     return weights, s_blob, inside, cv2.moments(weights)
 
 
-def _symmetrized(
+def _symmetrized(cfg: DetectorConfig,
     s: np.ndarray, blob: np.ndarray, peak_xy: tuple[int, int], peak: float
 ) -> tuple[np.ndarray, int, tuple[int, int, int, int]]:
     """The blob made point-symmetric about the centre of the half-peak region.
@@ -1104,11 +1334,11 @@ def _symmetrized(
         s, half_mask, peak_xy, 0, 0.5 * peak, 1e9, _MASK_FLAGS
     )
     core = half_mask[1 + hy : 1 + hy + hh, 1 + hx : 1 + hx + hw]
-    if _compact(core, half_area):
+    if _compact(cfg, core, half_area):
         m = cv2.moments(core, True)
         tx, ty = m["m10"] / m["m00"], m["m01"] / m["m00"]
     else:  # a highlight attached to the spot: centre on the spot's disc
-        _, (tx, ty), _ = _thick_part(core)
+        _, (tx, ty), _ = _thick_part(cfg, core)
     # Twice the centre, rounded: pixel i mirrors to (twice - i).
     twice_x, twice_y = round(2.0 * (hx + tx)), round(2.0 * (hy + ty))
     bx, by, bw, bh = cv2.boundingRect(blob)
@@ -1121,22 +1351,22 @@ def _symmetrized(
     return symmetric, cv2.countNonZero(symmetric), cv2.boundingRect(symmetric)
 
 
-def _core_peak(s: np.ndarray, cx: int, cy: int) -> tuple[float, int, int]:
-    """Maximum of the signal within `_CORE_HALF_PX` of (cx, cy): value and location."""
+def _core_peak(cfg: DetectorConfig, s: np.ndarray, cx: int, cy: int) -> tuple[float, int, int]:
+    """Maximum of the signal within `cfg.core_half_px` of (cx, cy): value and location."""
     rows, cols = s.shape
-    x0, y0 = max(cx - _CORE_HALF_PX, 0), max(cy - _CORE_HALF_PX, 0)
-    core = s[y0 : min(cy + _CORE_HALF_PX + 1, rows), x0 : min(cx + _CORE_HALF_PX + 1, cols)]
+    x0, y0 = max(cx - cfg.core_half_px, 0), max(cy - cfg.core_half_px, 0)
+    core = s[y0 : min(cy + cfg.core_half_px + 1, rows), x0 : min(cx + cfg.core_half_px + 1, cols)]
     if core.size == 0:
         return 0.0, cx, cy
     _, peak, _, (px, py) = cv2.minMaxLoc(core)
     return float(peak), x0 + px, y0 + py
 
 
-def _lo_frac(sigma_px: float) -> float:
+def _lo_frac(cfg: DetectorConfig, sigma_px: float) -> float:
     """Lower weight level (fraction of the peak) for a spot of this equivalent sigma."""
-    small, large = _SMALL_SIGMA_PX
+    small, large = cfg.small_sigma_px
     t = min(max((sigma_px - small) / (large - small), 0.0), 1.0)
-    return _LO_FRAC_SMALL + t * (_LO_FRAC - _LO_FRAC_SMALL)
+    return cfg.lo_frac_small + t * (cfg.lo_frac - cfg.lo_frac_small)
 
 
 def _spread_ratio(moments: dict[str, float], lo: float, hi: float) -> float:

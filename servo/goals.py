@@ -1,21 +1,29 @@
 """What the loop servos to: a fixed desired spot, or a path followed at constant speed.
 
 A goal gives, at time ``t_rel_s`` since it started, the desired pixel in each camera of the
-mode. Paths are drawn in one camera (the *lead*); the other camera's desired points come
-matched vertex by vertex, and both advance at the same fraction of each segment so the pair
-stays epipolar-consistent.
+mode, and the velocity of that pixel (px/s; zero for a point), which the loop feeds
+forward to the control law. Paths are drawn in one camera (the *lead*); the other
+camera's desired points come matched vertex by vertex, and both advance at the same fraction
+of each segment so the pair stays epipolar-consistent.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Goal", "LeadGoal", "PathGoal", "PointGoal", "goal_pixels", "resample_polyline",
-           "tracking_error_px"]
+from .timing import DEFAULT_MAX_RATE_RAD_S, MirrorLimits, SpeedProfile
+
+#: Smallest image displacement per rad of a mirror axis on the Table II bench (left camera,
+#: :func:`servo.timing.image_gain_px_per_rad`): the default scale of a path's limits.
+DEFAULT_PX_PER_RAD = 1470.0
+
+__all__ = ["DEFAULT_PX_PER_RAD", "Goal", "LeadGoal", "PathGoal", "PointGoal", "desired_velocity",
+           "goal_pixels", "resample_polyline", "tracking_error_px"]
 
 
 class Goal(Protocol):
@@ -25,6 +33,17 @@ class Goal(Protocol):
                 ) -> dict[str, np.ndarray]: ...
 
     def finished(self, t_rel_s: float) -> bool: ...
+
+    # Optional: ``desired_velocity(t_rel_s) -> {camera: (2,) px/s}``, the velocity of the
+    # desired pixels, fed forward by the loop (zero when a goal does not give it).
+
+
+def desired_velocity(goal: Goal, t_rel_s: float) -> dict[str, np.ndarray]:
+    """The goal's desired pixel velocity per camera (px/s); zeros when it gives none."""
+    f = getattr(goal, "desired_velocity", None)
+    if f is None:
+        return {c: np.zeros(2) for c in goal.cameras}
+    return f(t_rel_s)
 
 
 @dataclass
@@ -40,6 +59,9 @@ class PointGoal:
 
     def desired(self, t_rel_s: float, spots) -> dict[str, np.ndarray]:
         return self.pixels
+
+    def desired_velocity(self, t_rel_s: float) -> dict[str, np.ndarray]:
+        return {c: np.zeros(2) for c in self.pixels}
 
     def finished(self, t_rel_s: float) -> bool:
         return True
@@ -59,50 +81,141 @@ def resample_polyline(points_px: np.ndarray, step_px: float) -> np.ndarray:
 
 @dataclass
 class PathGoal:
-    """Follow a polyline at ``speed_px_s`` along the lead camera's path.
+    """Follow a polyline along the lead camera's path, at ``speed_px_s`` outside the
+    deliberate slow-downs of its speed profile (:mod:`servo.timing`).
+
+    The geometry is followed whatever the speed: the desired point stays on the polyline
+    and moves along it by the profile's time law ``s(t)`` (rest at both ends, acceleration
+    limited, slowed at each corner to what the mirror can turn within one period). Besides
+    the desired pixels, :meth:`desired_velocity` gives their velocity (px/s), which the loop
+    feeds forward to the law so that the spot moves with the desired point instead of
+    trailing it (:mod:`servo.control`).
 
     Parameters
     ----------
-    paths : camera -> (N, 2) vertices; all cameras have the same N (matched vertices).
-    speed_px_s : spot speed along the lead camera's path.
+    paths : camera -> (N, 2) vertices; all cameras have the same N (matched vertices). Every
+        camera's desired point advances at the same fraction of each segment as the lead's,
+        so a stereo pair of matched vertices stays epipolar-consistent.
+    speed_px_s : cruise speed of the spot along the lead camera's path.
     lead : the camera the path was drawn in (arc length is measured there).
-    lookahead_s : the desired point is taken this far ahead so that a proportional law
-        (which lags by ``1 / gain``) follows the path instead of trailing it; use 1 / gain.
+    lookahead_s : deprecated (the laws now take the path's velocity): the desired point taken
+        this far ahead, for laws without feed-forward; it cuts corners. Leave at 0.
+    limits : the mirror's limits in the lead image (:class:`servo.timing.MirrorLimits`);
+        default: the Table II bench's driver (:data:`DEFAULT_PX_PER_RAD`).
+    segment_speeds_px_s : (N - 1,) cruise speed per segment instead of ``speed_px_s``
+        everywhere (see :meth:`on_tissue`).
     """
 
     paths: dict[str, np.ndarray]
     speed_px_s: float
     lead: str = "left"
     lookahead_s: float = 0.0
+    limits: MirrorLimits | None = None
+    segment_speeds_px_s: np.ndarray | None = None
     cameras: tuple[str, ...] = field(init=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_px_s) and self.speed_px_s > 0):
             raise ValueError(f"speed_px_s must be positive and finite, got {self.speed_px_s!r}")
+        if self.lookahead_s:
+            warnings.warn("PathGoal.lookahead_s is deprecated: the loop feeds the path's "
+                          "velocity forward; a look-ahead cuts corners", DeprecationWarning,
+                          stacklevel=3)
         self.paths = {c: np.asarray(p, float) for c, p in self.paths.items()}
         n = {len(p) for p in self.paths.values()}
         if len(n) != 1 or n.pop() < 2:
             raise ValueError("paths must have the same number (>= 2) of vertices per camera")
         if self.lead not in self.paths:
             raise ValueError(f"lead camera {self.lead!r} has no path")
+        if self.limits is None:
+            self.limits = MirrorLimits.from_rate(DEFAULT_MAX_RATE_RAD_S, DEFAULT_PX_PER_RAD)
         lead = self.paths[self.lead]
-        self._s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(lead, axis=0),
-                                                                  axis=1))])
+        seg = np.linalg.norm(np.diff(lead, axis=0), axis=1)
+        self._s = np.concatenate([[0.0], np.cumsum(seg)])
+        self._seg = seg
         self.length_px = float(self._s[-1])
-        self.duration_s = self.length_px / self.speed_px_s
+        if self.segment_speeds_px_s is None:
+            cruise = np.full(len(seg), float(self.speed_px_s))
+        else:
+            cruise = np.asarray(self.segment_speeds_px_s, float)
+            if cruise.shape != seg.shape or not (np.all(np.isfinite(cruise))
+                                                 and np.all(cruise > 0)):
+                raise ValueError("segment_speeds_px_s must be N - 1 positive finite speeds")
+        fastest = float(cruise.max()) if len(cruise) else 0.0
+        if fastest > self.limits.max_speed_px_s:
+            raise ValueError(f"speed_px_s {fastest:.1f} px/s is above what the mirror can "
+                             f"follow ({self.limits.max_speed_px_s:.0f} px/s)")
+        self.profile = SpeedProfile(self._s, cruise, self._vertex_caps(lead, seg),
+                                    self.limits.accel_px_s2)
+        self.duration_s = self.profile.duration_s
         self.cameras = tuple(self.paths)
+
+    def _vertex_caps(self, lead: np.ndarray, seg: np.ndarray) -> np.ndarray:
+        """Corner speed at each vertex from the turn of the lead path there (zero-length
+        segments skipped)."""
+        caps = np.full(len(lead), np.inf)
+        d = np.diff(lead, axis=0)
+        prev = None
+        for i in range(len(seg)):
+            if seg[i] <= 0:
+                continue
+            u = d[i] / seg[i]
+            if prev is not None:
+                turn = math.atan2(prev[0] * u[1] - prev[1] * u[0], float(prev @ u))
+                caps[i] = self.limits.corner_speed_px_s(turn)
+            prev = u
+        return caps
+
+    @classmethod
+    def on_tissue(cls, paths: dict[str, np.ndarray], vertices_mm: np.ndarray,
+                  speed_mm_s: float, *, lead: str = "left",
+                  limits: MirrorLimits | None = None) -> PathGoal:
+        """A path run at ``speed_mm_s`` on the tissue: ``vertices_mm`` (N, 2 or 3) are the
+        tissue positions of the vertices (from the stereo pair through the calibration, or
+        a nominal scale); each segment's pixel speed is ``speed_mm_s`` times its px/mm."""
+        if not (math.isfinite(speed_mm_s) and speed_mm_s > 0):
+            raise ValueError(f"speed_mm_s must be positive and finite, got {speed_mm_s!r}")
+        lead_px = np.asarray(paths[lead], float)
+        mm = np.asarray(vertices_mm, float)
+        if mm.ndim != 2 or len(mm) != len(lead_px) or not np.all(np.isfinite(mm)):
+            raise ValueError("vertices_mm must give one finite tissue position per vertex")
+        seg_px = np.linalg.norm(np.diff(lead_px, axis=0), axis=1)
+        seg_mm = np.linalg.norm(np.diff(mm, axis=0), axis=1)
+        total_px, total_mm = float(seg_px.sum()), float(seg_mm.sum())
+        if total_mm <= 0 or total_px <= 0:
+            raise ValueError("the path has no length")
+        ratio = np.where(seg_mm > 0, seg_px / np.where(seg_mm > 0, seg_mm, 1.0),
+                         total_px / total_mm)
+        speeds = speed_mm_s * ratio
+        return cls(paths, float(speed_mm_s * total_px / total_mm), lead=lead, limits=limits,
+                   segment_speeds_px_s=speeds)
+
+    def _segment(self, s: float) -> tuple[int, float]:
+        i = int(np.searchsorted(self._s, s, side="right") - 1)
+        i = min(max(i, 0), len(self._s) - 2)
+        seg = self._s[i + 1] - self._s[i]
+        return i, 0.0 if seg == 0 else (s - self._s[i]) / seg
 
     def point_at(self, s_px: float) -> dict[str, np.ndarray]:
         """Desired pixels at arc length ``s_px`` (clamped to the path) along the lead path."""
-        s = min(max(s_px, 0.0), self.length_px)
-        i = int(np.searchsorted(self._s, s, side="right") - 1)
-        i = min(i, len(self._s) - 2)
-        seg = self._s[i + 1] - self._s[i]
-        f = 0.0 if seg == 0 else (s - self._s[i]) / seg
+        i, f = self._segment(min(max(s_px, 0.0), self.length_px))
         return {c: p[i] + f * (p[i + 1] - p[i]) for c, p in self.paths.items()}
 
+    def arc_length_at(self, t_rel_s: float) -> float:
+        """Arc length (lead px) of the desired point at ``t_rel_s``."""
+        return self.profile.at(t_rel_s + self.lookahead_s)[0]
+
     def desired(self, t_rel_s: float, spots) -> dict[str, np.ndarray]:
-        return self.point_at(self.speed_px_s * (t_rel_s + self.lookahead_s))
+        return self.point_at(self.arc_length_at(t_rel_s))
+
+    def desired_velocity(self, t_rel_s: float) -> dict[str, np.ndarray]:
+        """Velocity (px/s) of the desired pixels per camera at ``t_rel_s``: the profile's
+        speed along the lead segment, the same fraction per second on every camera's."""
+        s, v = self.profile.at(t_rel_s + self.lookahead_s)
+        i, _ = self._segment(s)
+        L = self._seg[i]
+        k = 0.0 if L == 0 else v / L
+        return {c: k * (p[i + 1] - p[i]) for c, p in self.paths.items()}
 
     def finished(self, t_rel_s: float) -> bool:
         return t_rel_s >= self.duration_s
@@ -179,6 +292,13 @@ class LeadGoal:
                 follow = follow + weight * (refined - follow)
         return {self.lead: lead_px, self.follower: follow}
 
+    def desired_velocity(self, t_rel_s: float) -> dict[str, np.ndarray]:
+        """The inner goal's (zero once it is finished, while the end point is refined)."""
+        if self.inner.finished(t_rel_s):
+            return {c: np.zeros(2) for c in self.cameras}
+        v = desired_velocity(self.inner, t_rel_s)
+        return {self.lead: v[self.lead], self.follower: v[self.follower]}
+
     def finished(self, t_rel_s: float) -> bool:
         return self.inner.finished(t_rel_s)
 
@@ -198,8 +318,7 @@ def tracking_error_px(goal: Goal, t_rel_s: float, spots: dict[str, np.ndarray],
                       desired: dict[str, np.ndarray]) -> dict[str, float]:
     """How far the spot is from where the goal wants it, per camera (px): the distance to
     the desired pixel for a point (and at a path's end), to the path itself while a path is
-    being followed (the desired point runs ahead of the spot by design, see
-    :class:`PathGoal`)."""
+    being followed (the fire tolerance is then about the path, not the moving point)."""
     inner = goal.inner if isinstance(goal, LeadGoal) else goal
     if isinstance(inner, PathGoal) and not inner.finished(t_rel_s):
         return {c: distance_to_polyline_px(inner.paths[c], spots[c]) for c in desired}

@@ -15,7 +15,9 @@ Safety (:mod:`servo.safety`) is enforced here, not by any user interface:
   until :meth:`ServoLoop.reset`, and the laser needs a new :meth:`ServoLoop.arm`;
 - a loop overrun with the laser already in STANDBY: that step holds the mirror (event
   ``"overrun"``), and servoing goes on;
-- operator presence (heartbeats) lapsing: laser STANDBY, and motion started under it stops;
+- operator presence (heartbeats) lapsing: laser STANDBY; motion commanded while the laser
+  was armed (READY/EMITTING), or still running with the laser armed, stops with it; a goal
+  set in STANDBY (aiming beam only, nothing can emit) is still reached;
 - the laser emits only while every :class:`servo.safety.FireConditions` holds.
 """
 
@@ -26,10 +28,11 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
-from typing import Literal, Protocol
+from typing import Literal
 
 import numpy as np
 
+from .calhealth import CalibrationHealth
 from .calibration import Calibration
 from .control import (
     AdaptiveMonoGeodesicLaw,
@@ -39,9 +42,11 @@ from .control import (
     StereoLinearLaw,
 )
 from .detect import Spot, SpotDetector
+from .devices import Bench, Frame, GroundTruth
+from .dose import DoseTracker
 from .geometry import pixels2bearings
-from .goals import Goal, PointGoal, goal_pixels, tracking_error_px
-from .mirror import MirrorDriver, TipTiltGeometry
+from .goals import Goal, PointGoal, desired_velocity, goal_pixels, tracking_error_px
+from .mirror import TipTiltGeometry
 from .safety import FireConditions, LaserInterlock, LaserState, SafetyConfig, SafetyError
 from .zones import NoFireZone, ZoneSet
 
@@ -53,25 +58,9 @@ ServoState = Literal["idle", "servoing", "converged", "spot_lost", "fault", "sto
 MODE_CAMERAS: dict[str, tuple[str, ...]] = {"mono": ("left",), "stereo": ("left", "right")}
 
 
-class Bench(Protocol):
-    """What the loop needs from a bench, simulated (:class:`servo.sim.SimulatedBench`) or
-    real."""
-
-    driver: MirrorDriver
-
-    @property
-    def camera_names(self) -> list[str]: ...
-
-    def intrinsics(self, camera: str) -> np.ndarray: ...
-
-    def m_z(self) -> np.ndarray: ...
-
-    def grab(self) -> dict[str, np.ndarray]: ...
-
-    def advance(self, dt_s: float) -> None: ...
-
-    # Optional: ``frame_ages_s() -> {camera: age of the last grabbed frame (s)}`` for the
-    # stale-frame check, and ``treatment`` (a :class:`servo.safety.TreatmentLaser`).
+# The calibration check counts spot pairs only while the mirror turns slower than this: at
+# 0.02 rad/s (about 44 px/s in the image) a camera 10 ms late sees the spot 0.4 px away.
+HEALTH_STILL_RAD_S = 0.02
 
 
 def _finite(*values) -> bool:
@@ -166,36 +155,56 @@ class ServoLoop:
 
     Parameters
     ----------
-    bench : the bench (cameras + mirror driver).
-    kinematics : the tip/tilt mirror model mapping beam angular velocity to axis rates.
+    bench : the bench (:class:`servo.devices.Bench`: cameras, mirror driver, treatment
+        laser).
+    kinematics : the tip/tilt mirror model mapping beam angular velocity to axis rates;
+        default the bench's own (``bench.kinematics``).
     calibration : weak calibration (F per camera); required for stereo. The mono law uses its
         ``c_R_m`` estimate when given, identity otherwise.
     config : :class:`LoopConfig`.
     detect : ``f(camera, image) -> Spot | None``; default one :class:`SpotDetector` per camera.
-        Benches without images (geometry-only simulation) provide ``ideal_spots()`` instead.
+        Simulated benches without images (geometry-only) are read through their ground
+        truth (:class:`servo.devices.GroundTruth`) instead.
     safety : thresholds of the laser interlock and of fault detection.
     clock : ``() -> s``, the time base of heartbeats and faults: the loop's own simulated
         time by default; the real-time console passes ``time.monotonic``.
+    health : runtime check of the calibration (:class:`servo.calhealth.CalibrationHealth`),
+        fed with every new frame's spot pair while the mirror is not rate-limited; while it
+        reports a drift the laser cannot be armed and does not emit. ``None``: not checked.
+    dose : the fluence on the tissue (:class:`servo.dose.DoseTracker`), fed every period with
+        the spot's tissue position; with a fluence limit the laser does not emit where one
+        more period would pass it. ``None``: not counted.
     """
 
     def __init__(
         self,
         bench: Bench,
-        kinematics: TipTiltGeometry,
+        kinematics: TipTiltGeometry | None = None,
         *,
         calibration: Calibration | None = None,
         config: LoopConfig | None = None,
         detect: Callable[[str, np.ndarray], Spot | None] | None = None,
         safety: SafetyConfig | None = None,
         clock: Callable[[], float] | None = None,
+        health: CalibrationHealth | None = None,
+        dose: DoseTracker | None = None,
     ) -> None:
         self.bench = bench
-        self.kinematics = kinematics
+        self.cameras = bench.cameras
+        self.kinematics = kinematics if kinematics is not None else bench.kinematics
+        self._truth = bench if isinstance(bench, GroundTruth) else None
         self.calibration = calibration
+        self.health = health
+        self.dose = dose
+        self._gated_emitting = False  # what the last step's gate left the laser doing
+        self._last_status = bench.driver.status()
+        self._health_q: np.ndarray | None = None  # mirror angles at the previous step
         self.config = config or LoopConfig()
-        self._detectors = {c: SpotDetector() for c in bench.camera_names}
+        self.camera_names = list(bench.cameras.camera_names)
+        self._detectors = {c: SpotDetector() for c in self.camera_names}
         self._detect = detect or (lambda c, img: self._detectors[c].detect(img))
-        self._K = {c: np.asarray(bench.intrinsics(c), float) for c in bench.camera_names}
+        self._K = {c: np.asarray(bench.cameras.intrinsics(c), float) for c in self.camera_names}
+        self._Kinv = {c: np.linalg.inv(K) for c, K in self._K.items()}
         self._goals: deque[Goal] = deque()
         self._goal: Goal | None = None
         self._goal_t0 = 0.0
@@ -204,19 +213,30 @@ class ServoLoop:
         self.state: ServoState = "idle"
         self.t_s = 0.0
         self._n = _Counters()
-        self.last_frames: dict[str, np.ndarray] = {}
+        self.last_frames: dict[str, np.ndarray] = {}  # images of the last grab
+        self.last_grab: dict[str, Frame] = {}
+        self._detections: dict[str, tuple] = {}  # camera -> (frame, detector, spot): see _sense
+        self._new_frame = True  # the last grab brought a new exposure
         self.last_spots: dict[str, Spot | None] = {}
         self._law = self._make_law(self.config)
         self.safety = safety or SafetyConfig()
         self.clock: Callable[[], float] = clock or (lambda: self.t_s)
-        self.interlock = LaserInterlock(self.safety, getattr(bench, "treatment", None))
+        self.interlock = LaserInterlock(self.safety, bench.treatment)
         self.zones = ZoneSet()
         self._lost_n = 0
         self._presence = False
+        # A goal was set (or queued) while the treatment laser was armed: presence loss
+        # stops that motion. Goals set in STANDBY only move the aiming beam and go on.
+        self._armed_motion = False
         self._frame_ages: dict[str, float] = {}
         self.last_tracked_rad: np.ndarray | None = None  # mirror angles, spot seen everywhere
         self.overruns = 0  # late steps in standby (held, not latched)
         self.last_overrun: str | None = None
+
+    @property
+    def frame_ages_s(self) -> dict[str, float]:
+        """Age (s) of each camera's last frame, as checked in the last step."""
+        return dict(self._frame_ages)
 
     # -- configuration ----------------------------------------------------------------------
     def _make_law(self, cfg: LoopConfig):
@@ -273,7 +293,13 @@ class ServoLoop:
         goal = PointGoal(self._check_pixels(pixels))
         self.check_goal(goal)
         self._goals.clear()
+        self._armed_motion = False
+        self._note_armed_motion()
         self._start_goal(goal)
+
+    def _note_armed_motion(self) -> None:
+        if self.laser != "standby":
+            self._armed_motion = True
 
     def check_goal(self, goal: Goal) -> None:
         """Raises SafetyError while a fault or stop is latched, or when the goal enters a
@@ -307,6 +333,7 @@ class ServoLoop:
     def add_goal(self, goal: Goal) -> None:
         """Queue a goal; it starts when the ones before it are reached."""
         self.check_goal(goal)
+        self._note_armed_motion()
         if self._goal is None:
             self._start_goal(goal)
         else:
@@ -322,6 +349,7 @@ class ServoLoop:
     def clear_goals(self) -> None:
         self._goals.clear()
         self._goal = None
+        self._armed_motion = False
         self._last_desired = None
         self.bench.driver.hold()
         if self.state not in ("spot_lost", "fault", "stopped"):
@@ -377,7 +405,10 @@ class ServoLoop:
         return list(self.interlock.faults)
 
     def arm(self) -> LaserState:
-        """Treatment laser STANDBY -> READY (SafetyError with a fault or stop latched)."""
+        """Treatment laser STANDBY -> READY (SafetyError with a fault or stop latched, or
+        with the calibration reported drifted)."""
+        if self.health is not None and not self.health.ok:
+            raise SafetyError(f"cannot arm: {self.health.message}")
         return self.interlock.arm(self.clock())
 
     def disarm(self) -> LaserState:
@@ -394,9 +425,14 @@ class ServoLoop:
         self.interlock.trip(code, message, self.clock())
         self._goals.clear()
         self._goal = None
+        self._armed_motion = False
         self._last_desired = None
         self.enabled = False
-        self.bench.driver.hold()
+        try:
+            self.bench.driver.hold()
+        except Exception as exc:  # a failing driver: the fault stands, say why it did not hold
+            self.interlock.trip("internal_error", f"mirror driver failed to hold: {exc}",
+                                self.clock())
         self.state = "stopped" if all(f.code == "stop" for f in self.interlock.faults) \
             else "fault"
 
@@ -442,14 +478,26 @@ class ServoLoop:
 
     # -- the loop ---------------------------------------------------------------------------
     def _sense(self) -> dict[str, Spot | None | np.ndarray]:
-        frames = self.bench.grab()
-        self.last_frames = frames
+        frames = self.cameras.grab()
+        self._new_frame = not frames or any(
+            self._detections.get(c, (None, None))[0] is not f for c, f in frames.items())
+        self.last_grab = frames
+        self.last_frames = {c: f.image for c, f in frames.items()}
         if frames:
-            return {c: self._detect(c, frames[c]) for c in self.bench.camera_names}
-        ideal = getattr(self.bench, "ideal_spots", None)
-        if ideal is None:
-            raise RuntimeError("bench returned no frames and has no ideal_spots()")
-        return ideal()
+            return {c: self._detect_frame(c, frames[c]) for c in self.camera_names}
+        if self._truth is None:
+            raise RuntimeError("the cameras returned no frames")
+        return self._truth.ideal_spots()
+
+    def _detect_frame(self, camera: str, frame: Frame) -> Spot | None:
+        """The spot in ``frame``; a camera slower than the loop delivers the same frame
+        (the same object) again until its next exposure: its detection is reused."""
+        cached = self._detections.get(camera)
+        if cached is not None and cached[0] is frame and cached[1] is self._detect:
+            return cached[2]
+        spot = self._detect(camera, frame.image)
+        self._detections[camera] = (frame, self._detect, spot)
+        return spot
 
     @staticmethod
     def _uv(s) -> np.ndarray | None:
@@ -470,28 +518,46 @@ class ServoLoop:
             sensed = self._sense()
         except Exception as exc:  # a camera that fails is a fault, not a crash
             found.append(("internal_error", f"camera read failed: {exc}"))
-            sensed = {c: None for c in self.bench.camera_names}
+            sensed = {c: None for c in self.camera_names}
         t1 = time.perf_counter()
         self.last_spots = {c: s for c, s in sensed.items() if isinstance(s, Spot) or s is None}
-        uv = {c: self._uv(sensed.get(c)) for c in self.bench.camera_names}
+        uv = {c: self._uv(sensed.get(c)) for c in self.camera_names}
         for c in cfg.cameras:
             if uv[c] is not None and not _finite(uv[c]):
                 found.append(("non_finite", f"spot position in the {c} image is {uv[c]}"))
                 uv[c] = None
-        ages = getattr(self.bench, "frame_ages_s", None)
-        self._frame_ages = ages() if ages is not None else {}
+        self._frame_ages = self.cameras.frame_ages_s()
         for c in cfg.cameras:
             age = self._frame_ages.get(c, 0.0)
             if age > self.safety.stale_frame_s:
                 found.append(("stale_frame", f"the {c} camera frame is {age * 1e3:.0f} ms old"))
-        m_z = self.bench.m_z()
-        if not _finite(m_z):
-            found.append(("non_finite", "beam direction from the mirror is not finite"))
+        try:
+            m_z = self.bench.m_z()
+        except Exception as exc:  # a driver whose read-back fails is a fault, not a crash
+            found.append(("internal_error", f"mirror read-back failed: {exc}"))
+            m_z = np.full(3, np.nan)
+        else:
+            if not _finite(m_z):
+                found.append(("non_finite", "beam direction from the mirror is not finite"))
         lost = any(uv[c] is None for c in cfg.cameras)
-        if not lost:
-            self.last_tracked_rad = self.bench.driver.angles_rad
+        q_now = self.bench.driver.angles_rad if _finite(m_z) else None
+        if not lost and q_now is not None:
+            self.last_tracked_rad = q_now
+        if (self.health is not None and self._new_frame and q_now is not None
+                and self._health_q is not None
+                and np.max(np.abs(q_now - self._health_q)) < HEALTH_STILL_RAD_S * cfg.period_s):
+            # A new exposure with the mirror (nearly) still: its spots and this m_z belong
+            # together. Mid-motion, a camera's latency would inflate the residual.
+            self.health.update_spots(m_z, {c: u for c, u in uv.items()
+                                           if u is not None and _finite(u)})
+        self._health_q = q_now
         watched = (self.enabled and self._goal is not None) or self.laser != "standby"
-        self._lost_n = self._lost_n + 1 if lost and watched else 0
+        # Count camera frames, not loop steps: a camera slower than the loop repeats a frame
+        # (and its missing spot) until the next exposure.
+        if not (lost and watched):
+            self._lost_n = 0
+        elif self._new_frame:
+            self._lost_n += 1
         if self._lost_n >= self.safety.lost_frames:
             gone = [c for c in cfg.cameras if uv[c] is None]
             found.append(("spot_lost", f"no spot in the {', '.join(gone)} image for "
@@ -525,13 +591,13 @@ class ServoLoop:
             if lost:
                 if self.state != "spot_lost":
                     event = "spot_lost"
-                    self.bench.driver.hold()
+                    self._hold(found)
                 self.state = "spot_lost"
             else:
                 if self.state == "spot_lost":
                     event = "spot_found"
                     self.state = "servoing"
-                omega = self._omega(uv, desired, m_z)
+                omega = self._omega(uv, desired, m_z, self._desired_rates())
                 q_cmd = self.bench.driver.command_rad
                 rates = self.kinematics.rates_from_omega(omega, q_cmd) if _finite(omega) \
                     else np.full(2, np.nan)
@@ -547,9 +613,14 @@ class ServoLoop:
                                       f"limit (asked {np.round(q_new, 4).tolist()} rad)"))
                     else:
                         event = self._check_reached(errors) or event
-        st = self.bench.driver.status()
-        if not _finite(st.angles_rad, st.command_rad, st.output_v):
-            found.append(("non_finite", "the mirror driver reports non-finite values"))
+        if not any(code == "internal_error" for code, _ in found):
+            try:
+                st = self.bench.driver.status()
+            except Exception as exc:
+                found.append(("internal_error", f"mirror driver status failed: {exc}"))
+            else:
+                if not _finite(st.angles_rad, st.command_rad, st.output_v):
+                    found.append(("non_finite", "the mirror driver reports non-finite values"))
         t2 = time.perf_counter()
         if overrun is None and budget is not None and late_s + (t2 - t0) > budget:
             overrun = f"step took {(t2 - t0) * 1e3:.1f} ms ({late_s * 1e3:.1f} ms late)"
@@ -557,7 +628,7 @@ class ServoLoop:
             if not hold_only:
                 found.append(("loop_overrun", overrun))
         if hold_only:
-            self.bench.driver.hold()  # cancel this step's command
+            self._hold(found)  # cancel this step's command
             omega = np.zeros(3)
             event = "overrun"
             self.overruns += 1
@@ -570,17 +641,40 @@ class ServoLoop:
         presence = self.interlock.presence(now)
         if self._presence and not presence:
             event = event or "heartbeat_lost"
-            if self.enabled:  # motion started under presence stops with it
+            # Motion commanded under the armed laser, or running while it is armed, stops
+            # with presence; a goal set in STANDBY (aiming beam only) is still reached.
+            if self.enabled and (self._armed_motion or self.laser != "standby"):
                 self.stop()
                 self.clear_goals()
                 omega = np.zeros(3)
         self._presence = presence
+        if self.dose is not None:
+            # The laser kept what the previous step's gate set until now (a fault or a
+            # disarm since can only have cut it short: counting the whole interval errs on
+            # the safe side). The position (0.1 ms) is needed only while armed or emitting.
+            placed = (self.interlock.state != "standby" or self._gated_emitting) and not lost
+            self.dose.step(self.dose.position_mm({c: uv[c] for c in cfg.cameras},
+                                                 stereo=cfg.mode == "stereo")
+                           if placed else None, now, emitted=self._gated_emitting)
         self._gate_laser(now, uv, desired, lost)
-        self.bench.advance(cfg.period_s)
+        self._gated_emitting = self.interlock.state == "emitting"
+        try:
+            self.bench.advance(cfg.period_s)  # the driver's one write of this period
+        except Exception as exc:  # a driver that raises: fault now, laser standby
+            self.trip("internal_error", f"mirror driver failed: {exc}")
+            omega = np.zeros(3)
+            event = "fault"
         tel = self._telemetry(uv, desired, errors, omega, t1 - t0, t2 - t1, event, now)
         self.t_s += cfg.period_s
         self._n.iteration += 1
         return tel
+
+    def _hold(self, found: list[tuple[str, str]]) -> None:
+        """Hold the mirror; a driver that raises adds an ``internal_error`` to ``found``."""
+        try:
+            self.bench.driver.hold()
+        except Exception as exc:
+            found.append(("internal_error", f"mirror driver failed to hold: {exc}"))
 
     def _gate_laser(self, now: float, uv: dict, desired: dict | None, lost: bool) -> None:
         """Evaluate the fire conditions for this period and set the treatment laser."""
@@ -600,15 +694,44 @@ class ServoLoop:
             on_target=on_target,
             outside_zones=outside,
             no_fault=not self.interlock.faults,
+            calibrated=self.health is None or self.health.ok,
+            # The next step may come late: the check looks 4 periods (or the last interval)
+            # ahead, so the limit holds unless a step is later than that (loop_overrun
+            # bounds it: SafetyConfig.overrun_s).
+            under_fluence_limit=self.dose is None or self.interlock.state == "standby"
+            or not self.dose.blocks(max(4 * self.config.period_s,
+                                        self.dose.last_interval_s or 0.0)),
         )
         self.interlock.update(now, cond)
 
-    def _omega(self, uv: dict, desired: dict, m_z: np.ndarray) -> np.ndarray:
-        x = {c: pixels2bearings(self._K[c], uv[c]) for c in self.config.cameras}
-        xs = {c: pixels2bearings(self._K[c], desired[c]) for c in self.config.cameras}
+    def _desired_rates(self) -> dict[str, np.ndarray]:
+        """The goal's desired pixel velocity (px/s) over the coming period (taken at its
+        middle: the command of this step moves the mirror until the next one)."""
+        t = self.t_s - self._goal_t0 + 0.5 * self.config.period_s
+        v = desired_velocity(self._goal, t)
+        return {c: np.asarray(v[c], float) for c in self.config.cameras}
+
+    def _omega(self, uv: dict, desired: dict, m_z: np.ndarray,
+               rates_px: dict | None = None) -> np.ndarray:
+        """The law's beam angular velocity; ``rates_px``: desired pixel velocities fed
+        forward as bearing velocities, ``d/dt (K^-1 p / |K^-1 p|) = (I - x x^T) K^-1 p_dot /
+        |K^-1 p|`` (p homogeneous, p_dot with a zero third component)."""
+        cams = self.config.cameras
+        x = {c: pixels2bearings(self._K[c], uv[c]) for c in cams}
+        xs = {c: pixels2bearings(self._K[c], desired[c]) for c in cams}
+        xs_dot: dict[str, np.ndarray | None] = {c: None for c in cams}
+        if rates_px is not None:
+            for c in cams:
+                if np.any(rates_px[c]):
+                    Kinv = self._Kinv[c]
+                    r = Kinv @ np.array([desired[c][0], desired[c][1], 1.0])
+                    d = Kinv @ np.array([rates_px[c][0], rates_px[c][1], 0.0])
+                    xc = xs[c]
+                    xs_dot[c] = (d - (xc @ d) * xc) / np.linalg.norm(r)
         if self.config.mode == "mono":
-            return self._law.omega(x["left"], xs["left"], m_z)
-        return self._law.omega(x["left"], x["right"], xs["left"], xs["right"], m_z)
+            return self._law.omega(x["left"], xs["left"], m_z, xs_dot["left"])
+        return self._law.omega(x["left"], x["right"], xs["left"], xs["right"], m_z,
+                               xs_dot["left"], xs_dot["right"])
 
     def _check_reached(self, errors: dict) -> str | None:
         err = max(float(np.hypot(*e)) for e in errors.values())
@@ -629,7 +752,10 @@ class ServoLoop:
     def _telemetry(self, uv, desired, errors, omega, detect_s, control_s, event,
                    clock_s) -> Telemetry:
         cams = self.config.cameras
-        st = self.bench.driver.status()
+        try:
+            st = self._last_status = self.bench.driver.status()
+        except Exception:  # a failing driver (a fault this step): its last known status
+            st = self._last_status
         errs = [float(np.hypot(*e)) for e in errors.values() if e is not None]
         tup = lambda a: None if a is None else (float(a[0]), float(a[1]))  # noqa: E731
         return Telemetry(

@@ -1,11 +1,12 @@
-"""Tip/tilt steering mirror: its kinematics and the driver that moves it.
+"""Tip/tilt steering mirror: its kinematics, and the limits every driver shares.
 
 The paper's actuator is a piezo tip/tilt platform (three piezos at 120 deg, push/pull pairs,
 one pivot for two orthogonal axes) behind an analog controller fed by a DAC (Section 5.1).
 :class:`TipTiltGeometry` gives the beam direction as a function of the two mirror angles and
-its Jacobian; :class:`SimulatedMirrorDriver` reproduces the electrical chain (angle <->
-voltage, limits, slew rate, DAC quantisation, first-order mechanics). Hardware drivers
-implement the same :class:`MirrorDriver` protocol.
+its Jacobian. :class:`LimitedMirror` is the :class:`servo.devices.MirrorDriver` the loop
+talks to, in front of any :class:`servo.devices.MirrorOutput` backend (the simulated chain
+in :mod:`servo.sim.mirror`, a DAQ, a piezo controller): the angle clamp and the safety rate
+limit are enforced here, once, never re-implemented by a backend.
 
 Frames: ``w`` is the bench (world) frame; ``m`` is the steering-mirror frame of the paper's
 "virtual camera" (eq. 13): origin at the pivot, ``m_z`` axis along the beam at rest.
@@ -14,18 +15,16 @@ Frames: ``w`` is the bench (world) frame; ``m`` is the steering-mirror frame of 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from .devices import DriverStatus, MirrorDriver, MirrorOutput
 from .geometry import check_vector, skew, unit
 
 __all__ = [
-    "DriverConfig",
     "DriverStatus",
+    "LimitedMirror",
     "MirrorDriver",
-    "SimulatedMirrorDriver",
     "TipTiltGeometry",
 ]
 
@@ -152,205 +151,136 @@ class TipTiltGeometry:
         return q
 
 
-@dataclass(frozen=True)
-class DriverConfig:
-    """Electrical and mechanical parameters of the tip/tilt chain (both axes alike).
+class LimitedMirror:
+    """The mirror driver of every bench: clamps and rate limit in front of a backend.
 
-    Angles are mechanical mirror angles; the beam turns by about twice as much.
-    ``angle = gain_rad_per_v * (voltage - offset_v)`` per axis.
+    :meth:`command_angles` clamps the request to ``[-angle_limit_rad, angle_limit_rad]``
+    intersected with the output's own range (:attr:`servo.devices.MirrorOutput.range_rad`);
+    per :meth:`advance` (once per loop period) the setpoint moves toward the request at most
+    ``max_rate_rad_s * dt_s`` per axis, and is written to the output: one write per step.
+    Limits hit are reported in :class:`DriverStatus`, never hidden.
 
-    Limits the driver enforces whatever it is asked: commands are clamped to
-    ``voltage_range_v`` and ``angle_limit_rad``; the setpoint then moves toward the request at
-    most ``max_rate_rad_s`` (per axis, per step: ``max_rate_rad_s * dt_s``), a safety rate
-    limit well under the amplifier's physical ``slew_rad_s``. A 200 px move at gain 10 needs
-    0.77 rad/s; the whole range at gain 10, 1.9 rad/s.
+    Parameters
+    ----------
+    output : the backend.
+    angle_limit_rad : mechanical angle limit per axis (rad, > 0).
+    max_rate_rad_s : safety rate limit per axis (rad/s, > 0), well under the actuator's
+        physical slew.
     """
 
-    gain_rad_per_v: float = 0.01
-    offset_v: tuple[float, float] = (0.0, 0.0)
-    voltage_range_v: tuple[float, float] = (-10.0, 10.0)
-    angle_limit_rad: float = 0.095
-    slew_rad_s: float = 20.0
-    max_rate_rad_s: float = 2.5
-    dac_bits: int = 16
-    bandwidth_hz: float = 250.0
-
-    def __post_init__(self) -> None:
-        lo, hi = self.voltage_range_v
-        checks = {
-            "gain_rad_per_v": self.gain_rad_per_v > 0,
-            "voltage_range_v": lo < hi,
-            "angle_limit_rad": self.angle_limit_rad > 0,
-            "slew_rad_s": self.slew_rad_s > 0,
-            "max_rate_rad_s": self.max_rate_rad_s > 0,
-            "dac_bits": 1 <= self.dac_bits <= 32,
-            "bandwidth_hz": self.bandwidth_hz > 0,
-        }
-        for name, ok in checks.items():
-            if not ok:
-                raise ValueError(f"{name} is out of range: {getattr(self, name)!r}")
-        if not all(np.isfinite(self.offset_v)) or len(self.offset_v) != 2:
-            raise ValueError("offset_v must be two finite voltages")
-
-    @property
-    def lsb_v(self) -> float:
-        """One DAC step in volts."""
-        lo, hi = self.voltage_range_v
-        return (hi - lo) / (2**self.dac_bits - 1)
-
-    def angles2volts(self, angles_rad: np.ndarray) -> np.ndarray:
-        return np.asarray(angles_rad, float) / self.gain_rad_per_v + np.asarray(self.offset_v)
-
-    def volts2angles(self, volts_v: np.ndarray) -> np.ndarray:
-        return self.gain_rad_per_v * (np.asarray(volts_v, float) - np.asarray(self.offset_v))
-
-
-@dataclass(frozen=True)
-class DriverStatus:
-    """What the driver did with the last command: limits hit are reported, not hidden."""
-
-    command_rad: tuple[float, float]
-    output_v: tuple[float, float]
-    angles_rad: tuple[float, float]
-    at_limit: bool
-    slew_limited: bool
-    held: bool
-    rate_limited: bool = False
-    requested_rad: tuple[float, float] | None = None
-
-
-@runtime_checkable
-class MirrorDriver(Protocol):
-    """What the servo loop needs from a tip/tilt actuator (simulated or hardware)."""
-
-    @property
-    def angles_rad(self) -> np.ndarray:
-        """Measured (or best known) mechanical angles (tip, tilt)."""
-        ...
-
-    @property
-    def command_rad(self) -> np.ndarray:
-        """The setpoint: last command after the clamp and the rate limit."""
-        ...
-
-    def command_angles(self, angles_rad: np.ndarray) -> DriverStatus:
-        """Ask for new angles; the driver enforces its limits and reports them."""
-        ...
-
-    def hold(self) -> DriverStatus:
-        """Stop moving: command the present position."""
-        ...
-
-    def advance(self, dt_s: float) -> None:
-        """Let ``dt_s`` of time pass (simulation); hardware drivers do nothing."""
-        ...
-
-    def status(self) -> DriverStatus: ...
-
-
-@dataclass
-class SimulatedMirrorDriver:
-    """Simulated piezo tip/tilt platform + analog controller + DAC.
-
-    :meth:`command_angles` clamps the request to the range. Per :meth:`advance`: the setpoint
-    moves toward the request at most at ``max_rate_rad_s`` (the safety rate limit), the output
-    voltage toward the setpoint at most at the slew rate, is quantised to the DAC step, and
-    the mirror follows through a first-order lag of bandwidth ``bandwidth_hz``.
-    """
-
-    config: DriverConfig = field(default_factory=DriverConfig)
-    initial_rad: tuple[float, float] = (0.0, 0.0)
-
-    def __post_init__(self) -> None:
-        q0 = check_vector(self.initial_rad, "initial_rad", size=2)
+    def __init__(self, output: MirrorOutput, *, angle_limit_rad: float,
+                 max_rate_rad_s: float) -> None:
+        self.output = output
+        self.angle_limit_rad = angle_limit_rad
+        self.max_rate_rad_s = _positive("max_rate_rad_s", max_rate_rad_s)
         self._limited = False
-        self._slewed = False
         self._rated = False
         self._held = False
-        self._cmd_v = self._clamp_volts(self.config.angles2volts(q0))
-        self._req_v = self._cmd_v.copy()
-        self._out_v = self._quantise(self._cmd_v)
-        self._angles = self.config.volts2angles(self._out_v)
+        self._closed = False
+        self._cmd = self._clamp(np.asarray(output.read_angles(), float))
+        self._limited = False
+        self._req = self._cmd.copy()
 
-    # -- helpers -------------------------------------------------------------------------
-    def _clamp_volts(self, v: np.ndarray) -> np.ndarray:
-        cfg = self.config
-        lo, hi = cfg.voltage_range_v
-        a_lo = cfg.angles2volts(np.full(2, -cfg.angle_limit_rad))
-        a_hi = cfg.angles2volts(np.full(2, cfg.angle_limit_rad))
-        v_lo = np.maximum(lo, np.minimum(a_lo, a_hi))
-        v_hi = np.minimum(hi, np.maximum(a_lo, a_hi))
-        clamped = np.clip(v, v_lo, v_hi)
-        self._limited = bool(np.any(np.abs(clamped - v) > 1e-12))
+    @property
+    def angle_limit_rad(self) -> float:
+        return self._angle_limit_rad
+
+    @angle_limit_rad.setter
+    def angle_limit_rad(self, value: float) -> None:
+        # Settable: a bench may be narrowed at run time (and tests inject limits this way).
+        self._angle_limit_rad = _positive("angle_limit_rad", value)
+
+    def range_rad(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low (2,), high (2,)): the angle limit intersected with the output's range."""
+        lo_o, hi_o = (np.asarray(a, float) for a in self.output.range_rad)
+        lim = self._angle_limit_rad
+        return np.maximum(lo_o, -lim), np.minimum(hi_o, lim)
+
+    def _clamp(self, q: np.ndarray) -> np.ndarray:
+        lo, hi = self.range_rad()
+        clamped = np.clip(q, lo, hi)
+        self._limited = bool(np.any(np.abs(clamped - q) > 1e-15))
         return clamped
 
-    def _quantise(self, v: np.ndarray) -> np.ndarray:
-        lo = self.config.voltage_range_v[0]
-        lsb = self.config.lsb_v
-        return lo + np.round((v - lo) / lsb) * lsb
-
-    # -- protocol ------------------------------------------------------------------------
+    # -- MirrorDriver ------------------------------------------------------------------------
     @property
     def angles_rad(self) -> np.ndarray:
-        return self._angles.copy()
+        return np.asarray(self.output.read_angles(), float).copy()
 
     @property
     def command_rad(self) -> np.ndarray:
-        return self.config.volts2angles(self._cmd_v)
+        return self._cmd.copy()
 
     @property
     def output_v(self) -> np.ndarray:
-        return self._out_v.copy()
-
-    def command_angles(self, angles_rad: np.ndarray) -> DriverStatus:
-        q = check_vector(angles_rad, "angles_rad", size=2)
-        self._held = False
-        self._req_v = self._clamp_volts(self.config.angles2volts(q))
-        return self.status()
+        """The output's last value (2,) in its own unit (volts on a DAQ)."""
+        return np.asarray(self.output.output_v, float).copy()
 
     @property
     def requested_rad(self) -> np.ndarray:
         """The last request after the clamp (the setpoint moves toward it)."""
-        return self.config.volts2angles(self._req_v)
+        return self._req.copy()
 
-    def settled(self, tol_rad: float = 1e-5) -> bool:
-        """Setpoint at the request and the mirror there (within ``tol_rad``)."""
-        return bool(np.all(np.abs(self._cmd_v - self._req_v) < 1e-12) and np.all(
-            np.abs(self._angles - self.command_rad) < tol_rad))
+    def command_angles(self, angles_rad: np.ndarray) -> DriverStatus:
+        q = check_vector(angles_rad, "angles_rad", size=2)
+        self._held = False
+        self._req = self._clamp(q)
+        return self.status()
 
     def hold(self) -> DriverStatus:
-        # Hold where the mirror is now, not where the last command wanted it.
-        self._cmd_v = self._clamp_volts(self.config.angles2volts(self._angles))
-        self._req_v = self._cmd_v.copy()
-        self._out_v = self._quantise(self._cmd_v)
+        # Hold where the mirror is now, not where the last command wanted it; written at once.
+        self._cmd = self._clamp(np.asarray(self.output.read_angles(), float))
+        self._req = self._cmd.copy()
         self._rated = False
         self._held = True
+        if not self._closed:
+            self.output.write_angles(self._cmd)
         return self.status()
 
     def advance(self, dt_s: float) -> None:
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be positive and finite, got {dt_s!r}")
-        cfg = self.config
-        max_set_v = cfg.max_rate_rad_s / cfg.gain_rad_per_v * dt_s
-        want = self._req_v - self._cmd_v
-        self._rated = bool(np.any(np.abs(want) > max_set_v + 1e-12))
-        self._cmd_v = self._cmd_v + np.clip(want, -max_set_v, max_set_v)
-        max_step_v = cfg.slew_rad_s / cfg.gain_rad_per_v * dt_s
-        step = np.clip(self._cmd_v - self._out_v, -max_step_v, max_step_v)
-        self._slewed = bool(np.any(np.abs(step) < np.abs(self._cmd_v - self._out_v) - 1e-12))
-        self._out_v = self._quantise(self._out_v + step)
-        target = cfg.volts2angles(self._out_v)
-        alpha = 1.0 - math.exp(-2.0 * math.pi * cfg.bandwidth_hz * dt_s)
-        self._angles = self._angles + alpha * (target - self._angles)
+        max_step = self.max_rate_rad_s * dt_s
+        want = self._req - self._cmd
+        self._rated = bool(np.any(np.abs(want) > max_step + 1e-15))
+        self._cmd = self._cmd + np.clip(want, -max_step, max_step)
+        if not self._closed:
+            self.output.write_angles(self._cmd)
+        self.output.advance(dt_s)
+
+    def settled(self, tol_rad: float = 1e-5) -> bool:
+        """Setpoint at the request and the mirror there (within ``tol_rad``)."""
+        return bool(np.all(np.abs(self._cmd - self._req) < 1e-15) and np.all(
+            np.abs(self.angles_rad - self._cmd) < tol_rad))
+
+    def _output_slew_limited(self) -> bool:
+        """Whether the output itself limited the last move (simulated slew); hardware
+        outputs do not say."""
+        return False
 
     def status(self) -> DriverStatus:
         return DriverStatus(
-            command_rad=tuple(self.command_rad.tolist()),
-            output_v=tuple(self._out_v.tolist()),
-            angles_rad=tuple(self._angles.tolist()),
+            command_rad=tuple(self._cmd.tolist()),
+            output_v=tuple(np.asarray(self.output.output_v, float).tolist()),
+            angles_rad=tuple(self.angles_rad.tolist()),
             at_limit=self._limited,
-            slew_limited=self._slewed,
+            slew_limited=self._output_slew_limited(),
             held=self._held,
             rate_limited=self._rated,
-            requested_rad=tuple(self.requested_rad.tolist()),
+            requested_rad=tuple(self._req.tolist()),
         )
+
+    def close(self) -> None:
+        """Hold, then release the output (it keeps its last value); idempotent."""
+        if self._closed:
+            return
+        self.hold()
+        self._closed = True
+        self.output.close()
+
+
+def _positive(name: str, value: float) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    return v

@@ -29,6 +29,9 @@ Schema (``PRAGMA user_version`` = :data:`SCHEMA_VERSION`)
 - ``events(id, session_id, t_utc, t_s, kind, code, detail)``
 - ``audit(id, session_id, t_utc, client, command, args_json, ok, status, result)``, made
   append-only by triggers that abort every UPDATE and DELETE.
+- ``image_segments`` and ``frames`` (version 2): the camera images stored beside the
+  database by :mod:`servo.imagestore`. Opening a version 1 file with a recorder adds them
+  (migration); the read side reads version 1 files too.
 
 Times: ``*_utc`` are ISO 8601 wall-clock strings with the UTC offset; ``t_s`` is the servo
 loop's time in seconds.
@@ -72,7 +75,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
+#: Schema versions the read side accepts (1: before the image tables; they read as empty).
+READABLE_VERSIONS: Final = frozenset({1, 2})
 
 #: Telemetry columns, in table / CSV order (the table also has ``id`` and ``session_id``).
 TELEMETRY_COLUMNS: Final[tuple[str, ...]] = (
@@ -123,6 +128,31 @@ _SCHEMA: Final[tuple[str, ...]] = (
         status INTEGER NOT NULL,
         result TEXT NOT NULL)""",
     "CREATE INDEX IF NOT EXISTS audit_session ON audit(session_id)",
+    # Version 2: camera images (servo.imagestore). One row per video segment file, one row
+    # per stored frame; a v1 file gets them at its first open by a recorder.
+    """CREATE TABLE IF NOT EXISTS image_segments (
+        id INTEGER PRIMARY KEY,
+        session_id INTEGER NOT NULL REFERENCES sessions(id),
+        camera TEXT NOT NULL,
+        segment INTEGER NOT NULL,
+        path TEXT NOT NULL,
+        codec TEXT NOT NULL,
+        started_utc TEXT NOT NULL,
+        n_frames INTEGER NOT NULL DEFAULT 0,
+        state TEXT NOT NULL DEFAULT 'open',
+        UNIQUE (session_id, camera, segment))""",
+    """CREATE TABLE IF NOT EXISTS frames (
+        id INTEGER PRIMARY KEY,
+        session_id INTEGER NOT NULL REFERENCES sessions(id),
+        camera TEXT NOT NULL,
+        frame_index INTEGER NOT NULL,
+        t_s REAL NOT NULL,
+        iteration INTEGER NOT NULL,
+        segment INTEGER NOT NULL,
+        segment_frame INTEGER NOT NULL,
+        offset INTEGER NOT NULL,
+        nbytes INTEGER NOT NULL)""",
+    "CREATE INDEX IF NOT EXISTS frames_session ON frames(session_id, camera, frame_index)",
     """CREATE TRIGGER IF NOT EXISTS audit_no_update BEFORE UPDATE ON audit
         BEGIN SELECT RAISE(ABORT, 'audit log is append-only'); END""",
     """CREATE TRIGGER IF NOT EXISTS audit_no_delete BEFORE DELETE ON audit
@@ -277,6 +307,7 @@ class SessionRecorder:
         self._db_lock = threading.Lock()  # one user of the connection at a time
         self._queue: deque[tuple[int, tuple[Any, ...]] | threading.Event] = deque()
         self._pending: list[list[tuple[Any, ...]]] = [[], [], []]  # rows kept for a retry
+        self._failing = False  # the last commit failed (its rows wait in _pending)
         self._pending_markers: list[threading.Event] = []
         self._backlog_tel = 0  # telemetry rows in _pending (read by telemetry())
         self._drop_lock = threading.Lock()
@@ -330,6 +361,12 @@ class SessionRecorder:
     def rows_written(self) -> int:
         """Rows committed so far (telemetry + events + audit)."""
         return self._rows_written
+
+    @property
+    def write_failing(self) -> bool:
+        """Whether the last write failed and rows are waiting for a retry (disk full, ...).
+        (Not ``_pending`` itself: the writer fills it while a normal batch is in progress.)"""
+        return self._failing
 
     @property
     def closed(self) -> bool:
@@ -519,7 +556,9 @@ class SessionRecorder:
             with self._db_lock:
                 if not self._commit(batch):  # kept for a retry at the next flush
                     self._pending, self._pending_markers = batch, markers
+                    self._failing = True
                     return
+        self._failing = False
         self._pending, self._pending_markers = [[], [], []], []
         self._backlog_tel = 0
         for m in markers:
@@ -626,9 +665,10 @@ def _connect_ro(path: str | Path) -> sqlite3.Connection:
     except sqlite3.DatabaseError as exc:
         conn.close()
         raise ValueError(f"{p} is not a sessions database ({exc})") from exc
-    if version != SCHEMA_VERSION:
+    if version not in READABLE_VERSIONS:
         conn.close()
-        raise ValueError(f"{p} is not a sessions database of schema version {SCHEMA_VERSION} "
+        raise ValueError(f"{p} is not a sessions database of schema version "
+                         f"{'/'.join(map(str, sorted(READABLE_VERSIONS)))} "
                          f"(user_version {version})")
     return conn
 
@@ -643,13 +683,15 @@ SELECT s.id, s.started_utc, s.ended_utc, s.config_json,
     (SELECT COUNT(*) FROM events WHERE session_id = s.id),
     (SELECT COUNT(*) FROM audit WHERE session_id = s.id),
     (SELECT MIN(t_s) FROM telemetry WHERE session_id = s.id),
-    (SELECT MAX(t_s) FROM telemetry WHERE session_id = s.id)
+    (SELECT MAX(t_s) FROM telemetry WHERE session_id = s.id),
+    (SELECT COUNT(*) FROM telemetry WHERE session_id = s.id AND laser = 'emitting'),
+    (SELECT COUNT(*) FROM events WHERE session_id = s.id AND kind = 'fault')
 FROM sessions s
 """
 
 
 def _session_summary(row: tuple[Any, ...]) -> dict[str, Any]:
-    sid, started, ended, config_json, n_tel, n_evt, n_aud, t_min, t_max = row
+    sid, started, ended, config_json, n_tel, n_evt, n_aud, t_min, t_max, n_emit, n_fault = row
     try:
         config = json.loads(config_json)
         mode = config.get("mode") if isinstance(config, dict) else None
@@ -660,6 +702,10 @@ def _session_summary(row: tuple[Any, ...]) -> dict[str, Any]:
         "n_telemetry": n_tel, "n_events": n_evt, "n_audit": n_aud,
         "duration_s": None if t_min is None else float(t_max - t_min),
         "mode": mode,
+        # rows emitting x the mean row period (the loop records one row per period)
+        "emission_s": 0.0 if not n_emit or n_tel < 2 else float(
+            n_emit * (t_max - t_min) / (n_tel - 1)),
+        "n_faults": n_fault,
     }
 
 
@@ -681,7 +727,9 @@ def list_sessions(path: str | Path) -> list[dict[str, Any]]:
     list of dict
         ``id``, ``started_utc``, ``ended_utc`` (None while open, or after a crash),
         ``n_telemetry``, ``n_events``, ``n_audit``, ``duration_s`` (span of the telemetry
-        ``t_s``; None without telemetry) and ``mode`` (from the config; None if absent).
+        ``t_s``; None without telemetry), ``mode`` (from the config; None if absent),
+        ``emission_s`` (rows with the laser emitting times the mean row period) and
+        ``n_faults`` (fault events).
 
     Raises
     ------

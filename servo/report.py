@@ -5,10 +5,11 @@
 ``SESSION`` is a session id or ``latest``; ``--db`` defaults to
 :func:`servo.recording.default_db_path`, ``--out`` to ``out/session-<id>``. Writes
 ``image_<camera>.png`` (spot trajectory in the image, u right / v down, desired spots
-marked), ``error.png`` (x and y error vs time per camera), ``velocity.png`` (beam angular
-velocity vs time) and ``laser.png`` (laser state vs time, fault events as vertical lines),
-then prints a JSON summary on stdout. Exit code 2 (message on stderr) for a missing
-database or an unknown session.
+marked), ``dose.png`` (the fluence on the tissue, when the laser emitted), ``error.png``
+(x and y error vs time per camera), ``velocity.png`` (beam angular velocity vs time) and
+``laser.png`` (laser state vs time, fault events as vertical lines), then prints a JSON
+summary on stdout. Exit code 2 (message on stderr) for a missing database or an unknown
+session.
 """
 
 from __future__ import annotations
@@ -23,8 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from .dose import load_fluence
+from .imagestore import session_dir
+from .plots import image_plot, pyplot, time_plot
 from .recording import default_db_path, events, list_sessions, session_info, telemetry_arrays
-from .simulate import _image_plot, _time_plot
 
 __all__ = ["LASER_LEVELS", "desired_spots", "main", "write_report"]
 
@@ -106,18 +109,15 @@ def write_report(db: Path, session_id: int, out: Path) -> dict[str, Any]:
     dict
         ``session_id``, ``mode``, ``started_utc``, ``ended_utc``, ``duration_s``,
         ``n_rows``, ``n_events``, ``n_faults``, ``final_error_px`` (last finite error; None
-        when never measured) and ``files`` (paths written).
+        when never measured), ``dose`` (the fluence on the tissue after the last stroke of
+        emission: ``energy_j``, ``peak_j_cm2``, ``emitting_s``, the spot, the limit and
+        ``strokes``; None without emission) and ``files`` (paths written).
 
     Raises
     ------
     KeyError
         When there is no such session.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     info = session_info(db, session_id)
     tel = telemetry_arrays(db, session_id)
     evts = events(db, session_id)
@@ -130,32 +130,75 @@ def write_report(db: Path, session_id: int, out: Path) -> dict[str, Any]:
         target = np.column_stack([tel[f"{c}_target_u"], tel[f"{c}_target_v"]])
         goals = desired_spots(target)
         moving = len(np.unique(target[np.all(np.isfinite(target), axis=1)], axis=0)) > len(goals)
-        written.append(_image_plot(plt, out / f"image_{c}.png", traj, goals,
-                                   f"{c} image, session {session_id}",
-                                   size_px=_image_size(info["meta"], c),
-                                   desired_px=target if moving else None))
+        written.append(image_plot(out / f"image_{c}.png", traj, goals,
+                                  title=f"{c} image, session {session_id}",
+                                  size_px=_image_size(info["meta"], c),
+                                  desired_px=target if moving else None))
     errors = []
     for c in cams:
         errors += [(tel[f"{c}_err_x"], "-", f"{c} x"), (tel[f"{c}_err_y"], "--", f"{c} y")]
-    written.append(_time_plot(plt, out / "error.png", t, errors, "error (px)",
-                              "Error versus time"))
+    written.append(time_plot(out / "error.png", t, errors, ylabel="error (px)",
+                             title="Error versus time"))
     omegas = [(tel[f"omega_{k}"], "-", f"omega_{k}") for k in "xyz"]
-    written.append(_time_plot(plt, out / "velocity.png", t, omegas,
-                              "beam angular velocity (rad/s)", "Mirror velocity"))
+    written.append(time_plot(out / "velocity.png", t, omegas,
+                             ylabel="beam angular velocity (rad/s)", title="Mirror velocity"))
     faults = [e for e in evts if e["kind"] == "fault" and e["t_s"] is not None]
-    written.append(_laser_plot(plt, out / "laser.png", t, tel["laser"], tel["faults"], faults))
+    written.append(_laser_plot(pyplot(), out / "laser.png", t, tel["laser"], tel["faults"], faults))
     err = tel["error_px"][np.isfinite(tel["error_px"])]
+    strokes = [e for e in evts if e["kind"] == "dose"]
+    try:  # the console writes the dose so far at the end of each stroke of emission
+        dose = json.loads(strokes[-1]["detail"]) if strokes else None
+    except (ValueError, TypeError):
+        dose = None
+    if dose is not None:
+        dose["strokes"] = len(strokes)
+    dose_file = session_dir(db, session_id) / "dose.npz"
+    if dose_file.exists():
+        try:
+            written.append(_dose_plot(pyplot(), out / "dose.png", load_fluence(dose_file),
+                                      title=f"Fluence on the tissue, session {session_id}"))
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"servo.report: the dose map {dose_file} is unreadable ({exc})",
+                  file=sys.stderr)
     return {
         "session_id": session_id, "mode": info["mode"], "started_utc": info["started_utc"],
         "ended_utc": info["ended_utc"], "duration_s": info["duration_s"],
         "n_rows": int(len(t)), "n_events": len(evts),
         "n_faults": sum(e["kind"] == "fault" for e in evts),
         "final_error_px": float(err[-1]) if len(err) else None,
+        "dose": dose,
         "files": [str(p) for p in written],
     }
 
 
-def _session_arg(text: str) -> int | str:
+def _dose_plot(plt: Any, path: Path, dose: Mapping[str, Any], *, title: str) -> Path:
+    """The fluence map (J/cm^2) in tissue coordinates (mm), cropped to where dose fell."""
+    F = dose["fluence_j_cm2"]
+    cell, (x0, y0) = dose["cell_mm"], dose["origin_mm"]
+    rows, cols = np.nonzero(F > 0)
+    fig, ax = plt.subplots(figsize=(6.0, 5.0))
+    if len(rows):
+        pad = 10
+        r0, r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, F.shape[0])
+        c0, c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, F.shape[1])
+        sub = F[r0:r1, c0:c1]
+        extent = (x0 + c0 * cell, x0 + c1 * cell, y0 + r1 * cell, y0 + r0 * cell)
+        im = ax.imshow(sub, extent=extent, cmap="inferno", interpolation="nearest")
+        fig.colorbar(im, ax=ax, label="fluence (J/cm²)")
+    s = dose.get("summary", {})
+    limit = s.get("max_fluence_j_cm2")
+    ax.set_title(f"{title}\n{s.get('energy_j', 0):.2f} J, peak {s.get('peak_j_cm2', 0):.0f} "
+                 f"J/cm²" + (f", limit {limit:g}" if limit else ""), fontsize=9)
+    ax.set_xlabel("tissue x (mm)")
+    ax.set_ylabel("tissue y (mm)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def session_arg(text: str) -> int | str:
+    """argparse type of a SESSION argument: an id (>= 1) or ``'latest'``."""
     if text == "latest":
         return text
     try:
@@ -170,7 +213,7 @@ def _session_arg(text: str) -> int | str:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m servo.report", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("session", type=_session_arg, metavar="SESSION",
+    ap.add_argument("session", type=session_arg, metavar="SESSION",
                     help="session id, or 'latest'")
     ap.add_argument("--db", type=Path, default=None,
                     help=f"sessions database (default {default_db_path()})")
@@ -201,7 +244,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f"{', ...' if len(sessions) > 10 else ''})")
     out = args.out if args.out is not None else Path("out") / f"session-{sid}"
     summary = write_report(db, sid, out)
-    print(json.dumps(summary, indent=2))
+    print(json.dumps(summary, indent=2, allow_nan=False))
     return 0
 
 

@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Literal, Protocol, runtime_checkable
+from typing import Literal
+
+from .devices import TreatmentLaser
 
 __all__ = [
     "FAULT_CODES",
@@ -31,7 +33,6 @@ __all__ = [
     "LaserState",
     "SafetyConfig",
     "SafetyError",
-    "SimulatedTreatmentLaser",
     "TreatmentLaser",
 ]
 
@@ -108,6 +109,10 @@ class FireConditions:
     on_target: bool = False
     outside_zones: bool = False
     no_fault: bool = False
+    calibrated: bool = False  # the calibration's runtime health (servo.calhealth) is ok
+    # One more period here keeps every tissue cell under the fluence limit (servo.dose);
+    # true when no limit is set.
+    under_fluence_limit: bool = False
 
     @property
     def all_hold(self) -> bool:
@@ -118,38 +123,6 @@ class FireConditions:
 
     def to_json(self) -> dict:
         return {f.name: bool(getattr(self, f.name)) for f in fields(self)}
-
-
-@runtime_checkable
-class TreatmentLaser(Protocol):
-    """The treatment laser's emission gate (hardware: the laser's remote interlock input)."""
-
-    def set_emission(self, on: bool) -> None: ...
-
-    @property
-    def emitting(self) -> bool: ...
-
-
-@dataclass
-class SimulatedTreatmentLaser:
-    """Records the gate: whether it emits, how many times it was switched, time emitted."""
-
-    _on: bool = False
-    switches: int = 0
-    emitted_s: float = 0.0
-
-    def set_emission(self, on: bool) -> None:
-        if bool(on) != self._on:
-            self.switches += 1
-        self._on = bool(on)
-
-    @property
-    def emitting(self) -> bool:
-        return self._on
-
-    def advance(self, dt_s: float) -> None:
-        if self._on:
-            self.emitted_s += dt_s
 
 
 @dataclass

@@ -20,8 +20,9 @@ import numpy as np
 
 from .analysis import summarise_run
 from .loop import LoopConfig, ServoLoop, Telemetry
-from .render import RenderConfig
+from .plots import image_plot, time_plot
 from .sim import SimulatedBench
+from .sim.render import RenderConfig
 
 __all__ = ["main", "run_scenario"]
 
@@ -64,73 +65,27 @@ def run_scenario(
 
 def write_figures(tel: Sequence[Telemetry], bench: SimulatedBench, out: Path) -> list[Path]:
     """PNG figures like the paper's Figs. 8-9."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     out.mkdir(parents=True, exist_ok=True)
     written = []
     t = np.array([r.t_s for r in tel])
     cams = list(tel[0].spots)
-    frames = bench.grab()
+    frames = {c: f.image for c, f in bench.cameras.grab().items()}
     for c in cams:
         traj = np.array([r.spots[c] if r.spots[c] else (np.nan, np.nan) for r in tel])
         goals = np.array([tel[0].targets[c]], float)
-        written.append(_image_plot(plt, out / f"image_{c}.png", traj, goals, f"{c} image",
-                                   frame=frames.get(c)))
+        written.append(image_plot(out / f"image_{c}.png", traj, goals, title=f"{c} image",
+                                  frame=frames.get(c)))
     errors = []
     for c in cams:
         e = np.array([r.errors_px[c] if r.errors_px[c] else (np.nan, np.nan) for r in tel])
         errors += [(e[:, 0], "-", f"{c} x"), (e[:, 1], "--", f"{c} y")]
-    written.append(_time_plot(plt, out / "error.png", t, errors, "error (px)",
-                              "Error versus time"))
+    written.append(time_plot(out / "error.png", t, errors, ylabel="error (px)",
+                             title="Error versus time"))
     w = np.array([r.omega_rad_s for r in tel])
     omegas = [(w[:, k], "-", f"omega_{name}") for k, name in enumerate("xyz")]
-    written.append(_time_plot(plt, out / "velocity.png", t, omegas,
-                              "beam angular velocity (rad/s)", "Mirror velocity"))
+    written.append(time_plot(out / "velocity.png", t, omegas,
+                             ylabel="beam angular velocity (rad/s)", title="Mirror velocity"))
     return written
-
-
-def _image_plot(plt, path: Path, traj_px: np.ndarray, goals_px: np.ndarray, title: str, *,
-                frame: np.ndarray | None = None, size_px: tuple[int, int] = (640, 480),
-                desired_px: np.ndarray | None = None) -> Path:
-    """One image-plane figure (u right, v down): the spot trajectory (N, 2; NaN rows where
-    it was not seen) from its first seen point, the desired spot(s) (M, 2) marked, over the
-    BGR ``frame`` when given; ``desired_px`` (K, 2): a moving desired spot, dashed."""
-    w, h = size_px
-    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=100)
-    if frame is not None:
-        ax.imshow(frame[..., ::-1], extent=(-0.5, w - 0.5, h - 0.5, -0.5))
-    ax.plot(traj_px[:, 0], traj_px[:, 1], "b-", lw=1.5, label="spot trajectory")
-    seen = traj_px[np.all(np.isfinite(traj_px), axis=1)]
-    if len(seen):
-        ax.plot(*seen[0], "*", color="orange", ms=12, label="initial")
-    if desired_px is not None:
-        ax.plot(desired_px[:, 0], desired_px[:, 1], "r--", lw=1, label="desired path")
-    ax.plot(goals_px[:, 0], goals_px[:, 1], "r+", ms=14, mew=2, label="desired")
-    ax.set_xlim(-0.5, w - 0.5)
-    ax.set_ylim(h - 0.5, -0.5)
-    ax.set_title(title)
-    ax.legend(loc="lower right", fontsize=8)
-    fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
-    return path
-
-
-def _time_plot(plt, path: Path, t: np.ndarray, series: list, ylabel: str, title: str) -> Path:
-    """One figure of curves against time; ``series`` holds (values, line style, label)."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
-    for values, style, label in series:
-        ax.plot(t, values, style, label=label)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
-    return path
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -155,11 +110,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                                        surface=args.surface)
     figs = write_figures(tel, bench, args.out)
     summary["figures"] = [str(p) for p in figs]
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary, allow_nan=False))
     else:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps(summary, indent=2, allow_nan=False))
         print(f"figures written to {args.out}", file=sys.stderr)
     return 0
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from servo.rig import table2_rig
+from servo.sim.rig import table2_rig
 
 
 @pytest.fixture(scope="session")

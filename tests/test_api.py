@@ -182,6 +182,67 @@ def test_curved_path_is_followed_at_constant_speed(client):
     assert stats["speed_error_rel"] < 0.05
 
 
+def test_circle_pattern_is_scanned_on_its_circle(client):
+    """``POST /api/pattern``: a circle (size = diameter) placed by its centre, followed like a
+    path. Its geometry is checked against the circle itself, the spot against the path."""
+    body = {"camera": "left", "kind": "circle", "center": [320, 235], "size_px": 80,
+            "speed_px_s": 100, "passes": 1}
+    r = client.post("/api/pattern", json={**body, "preview": True}, headers=H)
+    assert r.status_code == 200, r.text
+    left = np.array(r.json()["paths"]["left"])
+    radius = np.hypot(*(left - [320, 235]).T)
+    np.testing.assert_allclose(radius, 40.0, atol=0.1)  # every vertex on the circle
+    turned = np.unwrap(np.arctan2(*(left - [320, 235]).T[::-1]))
+    assert abs(abs(turned[-1] - turned[0]) - 2 * np.pi) < 0.05  # one full turn
+    assert r.json()["pattern"] == "circle" and _state(client)["pending_goals"] == 0
+    t0 = _state(client)["t"]
+    r = client.post("/api/pattern", json=body, headers=H)
+    assert r.status_code == 200, r.text
+    _wait(client, lambda s: s["servo"] == "converged" and s["pending_goals"] == 1,
+          timeout_s=40.0)
+    recs = client.get("/api/telemetry", params={"since": t0, "max_records": 5000},
+                      headers=H).json()["records"]
+    first = next(i for i, rec in enumerate(recs) if rec["event"] == "goal_reached")
+    traj = np.array([[rec["spots"]["left"]["u"], rec["spots"]["left"]["v"]]
+                     for rec in recs[first:] if rec["spots"]["left"] is not None])
+    off = np.abs(np.hypot(*(traj - [320, 235]).T) - 40.0)
+    assert off.mean() < 0.5 and off.max() < 1.5, (off.mean(), off.max())
+
+
+@pytest.mark.parametrize(("extra", "needle"), [
+    ({"kind": "circle", "size_px": 40, "spacing_px": 60}, "spacing_px"),
+    ({"kind": "line", "size_px": 40, "passes": 0}, "passes"),
+    ({"kind": "line", "size_px": -5}, "size_px"),
+    ({"kind": "circle", "size_px": 40, "size_mm": 2}, "size_px"),
+    ({"kind": "spiral", "size_px": 60, "speed_px_s": 1999}, "speed_px_s"),
+    ({"kind": "raster", "spacing_px": 5}, "polygon"),
+    ({"kind": "star", "size_px": 40}, "kind"),
+])
+def test_bad_pattern_is_refused_naming_the_field(client, extra, needle):
+    body = {"camera": "left", "center": [320, 235], "speed_px_s": 100, **extra}
+    r = client.post("/api/pattern", json=body, headers=H)
+    assert r.status_code == 422, r.text
+    assert needle in str(r.json()["detail"]), r.json()
+    assert _state(client)["pending_goals"] == 0  # nothing half-installed
+
+
+def test_pattern_crossing_a_zone_is_refused(client):
+    z = client.post("/api/zones", json={"camera": "left", "points": [[355, 225], [375, 225],
+                                                                      [375, 245], [355, 245]]},
+                    headers=H)
+    assert z.status_code == 200, z.text
+    try:
+        r = client.post("/api/pattern", json={"camera": "left", "kind": "raster",
+                                              "center": [0, 0], "spacing_px": 8,
+                                              "speed_px_s": 100,
+                                              "polygon": [[300, 210], [380, 210], [380, 260],
+                                                          [300, 260]]}, headers=H)
+        assert r.status_code == 409 and "no-fire zone" in r.json()["detail"], r.text
+        assert _state(client)["pending_goals"] == 0
+    finally:
+        client.delete("/api/zones", headers=H)
+
+
 def test_path_preview_does_not_start(client):
     s0 = _state(client)
     r = client.post("/api/path", json={"camera": "left", "points": [[250, 200], [350, 200]],

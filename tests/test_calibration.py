@@ -13,8 +13,8 @@ from servo.calibration import (
     estimate_fundamental,
     fundamental_from_pose,
 )
-from servo.render import RenderConfig
 from servo.sim import SimulatedBench
+from servo.sim.render import RenderConfig
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def _held_out(bench, rng, n=60):
         q = rng.uniform(-0.06, 0.06, 2)
         bench.driver.command_angles(q)
         bench.settle()
-        frames = bench.grab()
+        frames = {c: f.image for c, f in bench.cameras.grab().items()}
         spots = {c: SpotDetector().detect(frames[c]) for c in frames}
         if any(s is None for s in spots.values()):
             continue

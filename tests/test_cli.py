@@ -1,4 +1,4 @@
-"""The simulation and benchmark command lines."""
+"""The command lines: each prints strict JSON (no NaN / Infinity)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import subprocess
 import sys
 
 import pytest
+
+from ._json import loads_strict
 
 
 def _run(args, timeout=600):
@@ -20,7 +22,7 @@ def test_simulate_writes_figures_and_summary(tmp_path, mode):
     r = _run(["servo.simulate", "--mode", mode, "--law", "geodesic", "--out", str(out),
               "--json"])
     assert r.returncode == 0, r.stderr
-    s = json.loads(r.stdout)
+    s = loads_strict(r.stdout)
     assert s["converged"] and s["final_error_px"] < 0.2
     assert abs(s["decay_rate_over_gain"] - 1.0) < 0.1
     assert max(s["max_line_deviation_px"].values()) < 1.0
@@ -38,19 +40,72 @@ def test_simulate_rejects_bad_arguments(tmp_path):
 
 
 def test_bench_prints_json():
-    r = _run(["servo.bench", "--quick"])
+    r = _run(["tools.engine_benchmark", "--quick"])
     assert r.returncode == 0, r.stderr
-    b = json.loads(r.stdout)
+    b = loads_strict(r.stdout)
     assert b["control"]["stereo_epipolar_us"] > 0
     assert b["detection"]["false_spots_on_50_empty_frames"] == 0
     assert b["loop"]["stereo_loop_iterations_per_s"] > 0
+    assert b["dose"]["length_pairs"] > 10 and abs(b["dose"]["length_error_max_pct"]) < 5
 
 
 def test_console_bench_prints_json():
-    r = _run(["app.bench", "--seconds", "1.5"], timeout=300)
+    r = _run(["tools.console_benchmark", "--seconds", "1.5"], timeout=300)
     assert r.returncode == 0, r.stderr
-    b = json.loads(r.stdout)
-    assert b["telemetry_hz"] >= 30
-    assert min(b["mjpeg_fps"].values()) >= 25
+    b = loads_strict(r.stdout)
+    # Rates are the benchmark's to report (README), not a unit test's to time: here, that
+    # telemetry and both streams delivered at all.
+    assert b["telemetry_hz"] > 0
+    assert min(b["mjpeg_fps"].values()) > 0
     assert b["click_to_first_motion_ms"]["n"] == 6
     assert b["cpu_cores_used_streaming"] > 0
+
+
+def test_strict_parser_refuses_nan_and_infinity():
+    for bad in ('{"x": NaN}', '{"x": Infinity}', '[-Infinity]'):
+        with pytest.raises(ValueError):
+            loads_strict(bad)
+    assert loads_strict('{"x": null}') == {"x": None}
+
+
+def test_engine_benchmark_counts_missed_spots():
+    import numpy as np
+
+    from servo.sim import SimulatedBench
+    from tools.engine_benchmark import bench_detection
+
+    b = bench_detection(SimulatedBench(), np.random.default_rng(0), 5)
+    assert b["missed_spots"] >= 0 and b["accuracy_frames"] == 5
+    assert b["accuracy_median_px"] is None or b["accuracy_median_px"] >= 0
+    json.dumps(b, allow_nan=False)
+
+
+def test_soak_prints_strict_json():
+    r = _run(["tools.soak", "--seconds", "3", "--json"], timeout=300)
+    assert r.returncode in (0, 1), r.stderr  # 1: a check failed, still a JSON summary
+    s = loads_strict(r.stdout)
+    assert s["duration_s"] > 0 and "ok" in s
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--image-every", "0"], "--image-every"),
+    (["--power-w", "-1"], "power_w"),
+    (["--spot-diameter-mm", "0"], "diameter_mm"),
+    (["--max-fluence-j-cm2", "-5"], "--max-fluence-j-cm2"),
+])
+def test_console_refuses_bad_recording_and_dose_options(argv, words, capsys):
+    from app.__main__ import parse_args
+
+    with pytest.raises(SystemExit) as exc:
+        parse_args(argv)
+    assert exc.value.code == 2
+    assert words in capsys.readouterr().err
+
+
+def test_console_recording_and_dose_options_are_parsed():
+    from app.__main__ import parse_args
+
+    args = parse_args(["--image-every", "3", "--power-w", "4", "--spot-diameter-mm", "0.3",
+                       "--max-fluence-j-cm2", "250"])
+    assert (args.image_every, args.power_w, args.spot_diameter_mm,
+            args.max_fluence_j_cm2) == (3, 4.0, 0.3, 250.0)

@@ -18,6 +18,7 @@ import cv2
 
 from servo import recording
 
+from ._json import loads_strict
 from ._net import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -94,7 +95,7 @@ def test_kill_9_loses_at_most_the_last_second(tmp_path):
                         "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stderr
-    summary = json.loads(r.stdout)
+    summary = loads_strict(r.stdout)
     assert summary["session_id"] == sid and summary["n_rows"] == len(t)
     for name in ("image_left.png", "image_right.png", "error.png", "laser.png"):
         img = cv2.imread(str(out / name))

@@ -19,8 +19,8 @@ from servo.control import (
     StereoLinearLaw,
 )
 from servo.geometry import pixels2bearings, rotation_about_axis
-from servo.rig import AuxMirror, table2_rig
 from servo.sim import SimulatedBench
+from servo.sim.rig import AuxMirror, table2_rig
 
 from ._runs import closed_loop, random_move
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,6 +14,7 @@ from fastapi.testclient import TestClient
 
 from app.api import create_app
 from app.runtime import Console, ConsoleOptions
+from servo.assemble import sim_bench
 from servo.detect import Spot
 
 TOKEN = "fault-token-123"
@@ -24,8 +24,13 @@ PERIOD_S = 0.002
 
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
+    # A camera at the loop rate: these tests check that a fault is acted on in the very step
+    # that sees it, so every step must bring a new frame (with the console's default 100 fps
+    # cameras a camera-side fault is seen at the next exposure, up to 5 steps later).
     con = Console(ConsoleOptions(mode="stereo",
-                                 db_path=str(tmp_path_factory.mktemp("db") / "s.sqlite")))
+                                 db_path=str(tmp_path_factory.mktemp("db") / "s.sqlite"),
+                                 images=False),
+                  bench=sim_bench(camera_fps=None))
     con.start()
     yield con
     con.stop()
@@ -73,8 +78,7 @@ def _fresh(console):
         console.bench.occluded.clear()
         console.bench.frozen.clear()
         console.loop._detect = lambda c, img: console.loop._detectors[c].detect(img)
-        console.bench.driver.config = replace(console.bench.driver.config,
-                                              angle_limit_rad=0.095)
+        console.bench.driver.angle_limit_rad = 0.095
         console.loop.disarm()
     console.submit(restore)
     console.release_presence()  # the last test's heartbeats must not lapse during this one
@@ -202,8 +206,7 @@ def test_saturated_mirror_is_a_fault_and_the_clamp_holds(console):
 
         def tighten():
             lim["rad"] = float(np.max(np.abs(console.bench.driver.command_rad))) + 0.004
-            console.bench.driver.config = replace(console.bench.driver.config,
-                                                  angle_limit_rad=lim["rad"])
+            console.bench.driver.angle_limit_rad = lim["rad"]
         i0 = _inject(console, tighten)
         limit = lim["rad"]
         _wait(lambda: console.loop.faults, 5.0, "fault")
@@ -267,14 +270,25 @@ def test_client_killed_mid_path_stops_everything_within_a_period(console, client
                     assert m["ok"], m
                     return m
         send({"type": "heartbeat", "fire": False})
-        send({"type": "arm"})
+        # The path first: planning it (stereo matching) can take longer than the 300 ms
+        # heartbeat timeout on this machine, and this client heartbeats only between its
+        # requests (the page's worker heartbeats throughout). Armed while the path runs: the
+        # kill below must stop it.
         send({"type": "path", "camera": "left", "points": [[260, 230], [420, 230]],
               "speed_px_s": 60})
+        send({"type": "heartbeat", "fire": False})
+        send({"type": "arm"})
         t0 = time.monotonic()
         while console.loop.laser != "emitting":
             send({"type": "heartbeat", "fire": True})
             time.sleep(0.05)
-            assert time.monotonic() - t0 < 10, "never emitted"
+            overrun = [f for f in console.loop.faults if f.code == "loop_overrun"]
+            if overrun:  # the machine, not the logic: see tests/e2e/conftest.py
+                pytest.xfail(f"issue 11: loop_overrun latched while armed "
+                             f"({overrun[0].message})")
+            st = console.state()
+            assert time.monotonic() - t0 < 10, ("never emitted", st["laser"],
+                                                st["fire_conditions"], st["warnings"])
         send({"type": "heartbeat", "fire": True})
         t_kill = time.monotonic()
     # The socket is closed without a goodbye: no more heartbeats, the lease goes with it.

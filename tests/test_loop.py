@@ -8,8 +8,8 @@ import pytest
 
 from servo.goals import LeadGoal, PathGoal, PointGoal
 from servo.loop import LoopConfig, ServoLoop
-from servo.render import RenderConfig
 from servo.sim import SimulatedBench
+from servo.sim.render import RenderConfig
 
 from ._runs import random_move
 
@@ -131,7 +131,7 @@ def test_path_goal_reaches_its_end(bench_and_cal):
     path = np.array([start, start + [80.0, 0.0], start + [80.0, 60.0]])
     loop = ServoLoop(bench, bench.rig.steering, calibration=cal,
                      config=LoopConfig(mode="mono"))
-    goal = PathGoal({"left": path}, speed_px_s=120.0, lookahead_s=0.1)
+    goal = PathGoal({"left": path}, speed_px_s=120.0)
     loop.add_goal(goal)
     loop.start()
     tel = loop.run(int((goal.duration_s + 1.0) / 0.002))
@@ -187,3 +187,46 @@ def test_late_step_holds_in_standby_and_latches_when_armed():
     loop.arm()
     tel = loop.step(late_s=1.0)
     assert "loop_overrun" in tel.faults and tel.laser == "standby" and tel.state == "fault"
+
+
+def test_camera_slower_than_the_loop(bench_and_cal):
+    """``SimulatedBench(camera_fps=100)``: between two exposures ``grab`` returns the same
+    frames (ages under one frame interval, so never stale), the loop detects each frame
+    once, and servoing still ends < 0.2 px from the target (stereo, from random starts)."""
+    _, cal = bench_and_cal
+    bench = SimulatedBench(render=RenderConfig(specular=False), camera_fps=100.0)
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal, config=LoopConfig())
+    calls = []
+    default = loop._detect
+    loop._detect = lambda c, img: (calls.append(c), default(c, img))[1]
+    frames = []
+    for _ in range(25):  # 50 ms of bench time at 2 ms per step
+        loop.step()
+        frames.append(loop.last_frames["left"])
+        assert max(bench.cameras.frame_ages_s().values()) < 0.01 + 1e-9
+    new = [i for i in range(1, 25) if frames[i] is not frames[i - 1]]
+    assert new == [5, 10, 15, 20], new  # a new exposure every 5 steps (10 ms)
+    assert calls.count("left") == calls.count("right") == 5  # one detection per exposure
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        q0, target = random_move(bench.rig, rng, min_px=60.0, limit_rad=0.06)
+        bench.driver.command_angles(q0)
+        bench.settle(0.1)
+        loop.set_target(target)
+        loop.start()
+        tel = loop.run(1200)
+        assert tel[-1].state == "converged", tel[-1]
+        assert max(_truth_error(bench, target).values()) < 0.2
+    # One exposure without the spot (5 loop steps) is one lost frame: held, not a fault;
+    # two exposures latch spot_lost.
+    loop.arm()
+    loop.heartbeat(False)
+    while bench.time_s + 1e-9 < bench._next_exposure_s:
+        loop.step()
+    bench.occluded.add("right")
+    held = [loop.step() for _ in range(5)]
+    assert all(t.state == "spot_lost" and not t.faults for t in held), held[-1]
+    tel = [loop.step() for _ in range(5)]
+    assert "spot_lost" in tel[-1].faults, tel[-1]
+    with pytest.raises(ValueError, match="camera_fps"):
+        SimulatedBench(render=None, camera_fps=0.0)

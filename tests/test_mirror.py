@@ -7,7 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from servo.mirror import DriverConfig, MirrorDriver, SimulatedMirrorDriver, TipTiltGeometry
+from servo.devices import MirrorDriver
+from servo.mirror import TipTiltGeometry
+from servo.sim.mirror import DriverConfig, SimulatedMirrorDriver
 
 
 def test_tip_turns_the_beam_by_twice_the_mirror_angle(rig):
@@ -122,7 +124,8 @@ def test_slew_rate_limits_output_motion():
     d.command_angles(np.array([0.05, 0.0]))
     d.advance(0.002)
     assert d.status().slew_limited
-    assert cfg.volts2angles(d.output_v)[0] == pytest.approx(0.002, abs=cfg.lsb_v * 0.01)
+    assert cfg.volts2angles(d.output.amplifier_v)[0] == pytest.approx(0.002,
+                                                                     abs=cfg.lsb_v * 0.01)
 
 
 def test_dac_quantisation():

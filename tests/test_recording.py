@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 import signal
@@ -35,6 +34,8 @@ from servo.recording import (
 )
 from servo.report import main as report_main
 from servo.sim import SimulatedBench
+
+from ._json import loads_strict
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -295,7 +296,7 @@ def test_report_writes_figures_and_summary(recorded, records, tmp_path):
     out = tmp_path / "report"
     r = _run_report("latest", "--db", str(db), "--out", str(out))
     assert r.returncode == 0, r.stderr
-    summary = json.loads(r.stdout)
+    summary = loads_strict(r.stdout)
     assert summary["session_id"] == sid and summary["n_rows"] == len(records)
     assert summary["n_faults"] == 1
     assert summary["duration_s"] == pytest.approx(records[-1].t_s - records[0].t_s)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from servo.geometry import reflect_points, rotation_about_axis
-from servo.rig import AuxMirror, table2_rig
-from servo.surfaces import PlanarPatch, SphericalCap
+from servo.sim.rig import AuxMirror, table2_rig
+from servo.sim.surfaces import PlanarPatch, SphericalCap
 
 
 def _reflect(d, n):

@@ -17,21 +17,20 @@ from matplotlib.path import Path
 
 from servo.goals import PathGoal, PointGoal
 from servo.loop import LoopConfig, ServoLoop
-from servo.mirror import DriverConfig
 from servo.safety import (
     FireConditions,
     LaserInterlock,
     SafetyConfig,
     SafetyError,
-    SimulatedTreatmentLaser,
 )
-from servo.sim import SimulatedBench
+from servo.sim import DriverConfig, SimulatedBench, SimulatedTreatmentLaser
 from servo.zones import NoFireZone, check_polygon
 
 PERIOD_S = LoopConfig().period_s
 HEARTBEAT_EVERY_S = 0.05  # simulated seconds between heartbeats (the page sends 100 ms)
 ALL_HOLD = FireConditions(armed=True, presence=True, tracked=True, on_target=True,
-                          outside_zones=True, no_fault=True)
+                          outside_zones=True, no_fault=True, calibrated=True,
+                          under_fluence_limit=True)
 
 
 # -- fixtures and helpers --------------------------------------------------------------------
@@ -144,7 +143,8 @@ def _update(il, now, **unmet):
 def test_interlock_emits_only_with_every_condition():
     il, laser = _armed_interlock()
     assert _update(il, 0.01) == "emitting" and laser.emitting
-    for name in ("armed", "presence", "tracked", "on_target", "outside_zones", "no_fault"):
+    for name in ("armed", "presence", "tracked", "on_target", "outside_zones", "no_fault",
+                 "calibrated"):
         cond = FireConditions(**{**ALL_HOLD.to_json(), name: False})
         assert cond.unmet() == [name] and not cond.all_hold
         assert il.update(0.02, cond) == "ready" and not laser.emitting
@@ -294,6 +294,61 @@ def test_heartbeat_timeout_stops_the_laser_and_the_servo(cal):
     converge_emitting(loop, bench, spots_at((0.0, 0.0)), op)
 
 
+def _lapse_mid_move(loop, bench, op):
+    """Let presence lapse mid-move; returns the records up to and including the lapse."""
+    op.run(30)  # at least one heartbeat after any arm() (arming is a heartbeat too)
+    op.present = False
+    tel = op.run_until(lambda t: t.event == "heartbeat_lost", 400)
+    assert tel[-1].t_s - op.last_hb > 0.3 >= tel[-2].t_s - op.last_hb - 1e-12
+    return tel
+
+
+def test_standby_target_is_reached_after_presence_loss(cal):
+    """A target set in STANDBY only moves the aiming beam: a late heartbeat (a stalled page)
+    does not stop it, and the laser stays in STANDBY throughout."""
+    bench, loop = make_loop(cal, (-0.04, -0.03), gain=3.0)  # slow: still moving at the lapse
+    op = Operator(loop, bench, fire=False)
+    op.run(5)  # presence established, laser never armed
+    target = spots_at((0.04, 0.03))
+    loop.set_target(target)
+    loop.start()
+    tel = _lapse_mid_move(loop, bench, op)
+    assert tel[-1].error_px > 10 and tel[-1].state == "servoing" and loop.enabled
+    tel = op.run_until(lambda t: t.state == "converged", 1500)
+    assert all(t.laser == "standby" for t in tel) and not bench.treatment.emitting
+    truth = bench.ideal_spots()
+    assert max(np.linalg.norm(truth[c] - target[c]) for c in target) < 0.2
+
+
+@pytest.mark.parametrize("armed_when", ["at_start", "later"])
+def test_motion_under_the_armed_laser_stops_on_presence_loss(cal, armed_when):
+    """A path set while armed, or a standby target still moving once the laser is armed,
+    stops when presence lapses (laser STANDBY, goals dropped, mirror held)."""
+    bench, loop = make_loop(cal, (-0.04, -0.03), gain=3.0)
+    op = Operator(loop, bench, fire=False)
+    op.run(5)
+    if armed_when == "at_start":
+        loop.arm()
+        start, end = spots_at((-0.04, -0.03)), spots_at((0.04, 0.03))
+        paths = {c: np.array([start[c], end[c]]) for c in start}
+        loop.set_target(start)
+        loop.add_goal(PathGoal(paths, 60.0))
+        loop.start()
+        loop.disarm()  # disarmed again: the path was still commanded under the armed laser
+    else:
+        loop.set_target(spots_at((0.04, 0.03)))
+        loop.start()
+        op.run(5)
+        loop.arm()
+    tel = _lapse_mid_move(loop, bench, op)
+    lapse = tel[-1]
+    assert lapse.laser == "standby" and lapse.state == "idle" and not loop.enabled
+    assert loop.pending_goals == 0 and bench.driver.status().held
+    held = bench.driver.angles_rad
+    for t in op.run(30):
+        np.testing.assert_allclose(t.mirror_rad, held, atol=1e-5)
+
+
 def test_heartbeat_timeout_while_emitting(cal):
     bench, loop = make_loop(cal)
     op, _ = converge_emitting(loop, bench, spots_at((0.02, 0.0)))
@@ -419,14 +474,16 @@ def test_non_finite_mirror_direction_is_a_fault_and_blocks_reset(cal, monkeypatc
 
 
 def test_loop_overrun_is_a_fault(cal):
-    bench, loop = make_loop(cal, safety=SafetyConfig(overrun_s=0.01))
+    # A budget no step's own computation comes near on a loaded 2-core machine (10 ms did,
+    # now and then): the late start alone must trip it.
+    bench, loop = make_loop(cal, safety=SafetyConfig(overrun_s=0.5))
     op = Operator(loop, bench)
     loop.set_target(spots_at((0.03, 0.0)))
     loop.start()
     loop.arm()
     tel = op.run(5)
     assert not tel[-1].faults and tel[-1].laser == "ready"
-    tel = op.step(late_s=0.02)
+    tel = op.step(late_s=0.6)
     assert tel.faults == ("loop_overrun",)  # started late and too long in all: latched once
     assert_fault_step(tel, loop, bench, "loop_overrun")
     # No deadline configured: lateness means nothing.

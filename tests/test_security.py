@@ -35,10 +35,9 @@ from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 from websockets.sync.client import connect
 
-from app.api import create_app
+from app.api import create_app, iter_routes
 from app.runtime import Console, ConsoleOptions
-from app.soak import UvicornThread
-from tests._net import free_port
+from tests._net import UvicornThread, free_port
 
 TOKEN = "sec-token-4242"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -53,6 +52,9 @@ API_CALLS: dict[tuple[str, str], tuple[str, dict | None]] = {
     ("POST", "/api/targets"): ("/api/targets", {"camera": "left", "points": [[250, 190]]}),
     ("POST", "/api/path"): ("/api/path", {"camera": "left", "points": [[250, 190], [270, 190]],
                                           "speed_px_s": 50.0, "preview": True}),
+    ("POST", "/api/pattern"): ("/api/pattern", {"camera": "left", "kind": "line",
+                                                "center": [260, 190], "size_px": 20.0,
+                                                "speed_px_s": 50.0, "preview": True}),
     ("POST", "/api/servo/start"): ("/api/servo/start", None),
     ("POST", "/api/servo/stop"): ("/api/servo/stop", None),
     ("POST", "/api/stop"): ("/api/stop", None),
@@ -64,16 +66,25 @@ API_CALLS: dict[tuple[str, str], tuple[str, dict | None]] = {
     ("GET", "/api/zones"): ("/api/zones", None),
     ("POST", "/api/zones"): ("/api/zones", {"camera": "left", "points": TRIANGLE}),
     ("DELETE", "/api/zones"): ("/api/zones", None),
-    ("DELETE", "/api/zones/{zone_id}"): ("/api/zones/1", None),
+    ("DELETE", "/api/zones/{zone}"): ("/api/zones/1", None),
     ("POST", "/api/clear"): ("/api/clear", None),
     ("POST", "/api/undo"): ("/api/undo", None),
     ("GET", "/api/config"): ("/api/config", None),
     ("PATCH", "/api/config"): ("/api/config", {"gain": 10.0}),
+    ("GET", "/api/dose"): ("/api/dose?stride=20", None),
+    ("GET", "/api/dose/overlay/{camera}.png"): ("/api/dose/overlay/left.png", None),
+    ("PATCH", "/api/dose"): ("/api/dose", {"power_w": 2.0}),
+    ("DELETE", "/api/dose"): ("/api/dose", None),
     ("GET", "/api/telemetry"): ("/api/telemetry?since=0&max_records=10", None),
+    ("GET", "/api/presence"): ("/api/presence?since=0", None),
     ("GET", "/api/sessions"): ("/api/sessions", None),
     ("GET", "/api/sessions/{session_id}"): ("/api/sessions/1?audit_limit=5", None),
     ("GET", "/api/sessions/{session_id}/telemetry.csv"): ("/api/sessions/1/telemetry.csv",
                                                           None),
+    ("GET", "/api/sessions/{session_id}/export.mcap"): ("/api/sessions/1/export.mcap", None),
+    ("GET", "/api/sessions/{session_id}/replay.json"): ("/api/sessions/1/replay.json", None),
+    ("GET", "/api/sessions/{session_id}/frames/{camera}/{index}"): (
+        "/api/sessions/1/frames/left/0", None),
     ("GET", "/api/frames/{camera}.jpg"): ("/api/frames/left.jpg", None),
     ("GET", "/api/stream/{camera}"): ("/api/stream/left", None),
 }
@@ -86,7 +97,7 @@ STREAMING = {("GET", "/api/stream/{camera}")}  # infinite: only the status line 
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
     db = tmp_path_factory.mktemp("sec") / "sec.sqlite"
-    con = Console(ConsoleOptions(mode="stereo", db_path=str(db)))
+    con = Console(ConsoleOptions(mode="stereo", db_path=str(db), images=False))
     con.start()
     yield con
     con.stop()
@@ -136,7 +147,7 @@ def _clean(console):
 
 def _http_routes(app) -> set[tuple[str, str]]:
     out = set()
-    for r in app.routes:
+    for r in iter_routes(app):
         if isinstance(r, APIRoute | Route) and not isinstance(r, Mount):
             for m in r.methods or ():
                 if m != "HEAD":
@@ -152,12 +163,12 @@ def test_every_route_is_classified(app):
     assert api - set(API_CALLS) == set(), "routes under /api not covered by API_CALLS"
     assert set(API_CALLS) - api == set(), "API_CALLS lists routes the app does not have"
     assert routes - api - PUBLIC == set(), "routes outside /api that are neither /api nor PUBLIC"
-    ws = {r.path for r in app.routes if isinstance(r, APIWebSocketRoute)}
+    ws = {r.path for r in iter_routes(app) if isinstance(r, APIWebSocketRoute)}
     assert ws == {"/ws"}
-    mounts = {r.path for r in app.routes if isinstance(r, Mount)}
+    mounts = {r.path for r in iter_routes(app) if isinstance(r, Mount)}
     assert mounts == {"/static"}
     # Every /api route really has the token dependency (not only a check in some handlers).
-    for r in app.routes:
+    for r in iter_routes(app):
         if isinstance(r, APIRoute) and r.path.startswith("/api"):
             assert r.dependencies, f"{r.path} has no dependency (the token check)"
 
@@ -202,9 +213,12 @@ def test_api_routes_with_the_token_are_not_refused(console, fresh):
 def test_page_and_static_files_need_no_token(client):
     r = client.get("/")
     assert r.status_code == 200 and "<html" in r.text.lower()
-    for name in ("app.js", "style.css", "index.html"):
+    for name in ("js/main.js", "js/presence.worker.js", "js/protocol.js", "style.css",
+                 "index.html"):
         r = client.get(f"/static/{name}")
         assert r.status_code == 200 and len(r.content) > 0, name
+        if name.endswith(".js"):  # ES modules load only with a JavaScript MIME type
+            assert "javascript" in r.headers["content-type"], r.headers["content-type"]
     assert client.get("/static/nope.js").status_code == 404
 
 
@@ -279,7 +293,7 @@ def test_websocket_with_a_bad_client_id_is_closed_1008(client):
 # -- Host header (DNS rebinding) -------------------------------------------------------------
 @pytest.mark.parametrize("host", ["evil.example", "evil.example:8000", "127.0.0.1.evil.example"])
 def test_foreign_host_header_is_refused_http(client, host):
-    for url in ("/api/state", "/", "/static/app.js"):
+    for url in ("/api/state", "/", "/static/js/main.js"):
         r = client.get(url, headers={**AUTH, "Host": host})
         assert r.status_code == 400, (url, r.status_code)
     assert client.get("/api/state", headers=AUTH).status_code == 200

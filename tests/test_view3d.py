@@ -14,8 +14,8 @@ import viser.transforms as vtf
 
 from app.view3d import SCALE, BenchView, click_ray_to_tissue_point
 from servo.geometry import reflect_points
-from servo.render import RenderConfig, render_background
-from servo.rig import Rig, table2_rig
+from servo.sim.render import RenderConfig, render_background
+from servo.sim.rig import Rig, table2_rig
 
 from ._net import port_is_free
 
@@ -306,3 +306,34 @@ def test_concurrent_updates_and_toggles(view: BenchView, frames: dict[str, np.nd
         t.join(timeout=30)
     assert not errors, errors
     assert view.virtual_tissue.visible == view.virtual_checkbox.value
+
+
+def test_still_scene_sends_nothing_but_the_idle_thumbnails(view: BenchView,
+                                                          frames: dict[str, np.ndarray]) -> None:
+    """viser renders on demand: a converged spot (sub-pixel detection noise, mirror
+    corrections of a few microradians) must not make the browser redraw 20 times a second.
+    Motion is still sent at once."""
+    rng = np.random.default_rng(3)
+    q0 = np.array([0.01, -0.01])
+    view.update(mirror_rad=q0, frames=frames, spots={"left": (320.0, 240.0), "right": None})
+    before = dict(view.sent)
+    t_end = time.monotonic() + 1.5
+    n = 0
+    while time.monotonic() < t_end:  # 20 Hz, as the console's publisher
+        noise = rng.normal(0, 0.05, 2)
+        view.update(mirror_rad=q0 + rng.normal(0, 2e-6, 2), frames=frames, laser="ready",
+                    spots={"left": (320.0 + noise[0], 240.0 + noise[1]), "right": None})
+        n += 1
+        time.sleep(0.05)
+    assert n >= 20
+    assert view.sent["geometry"] == before["geometry"], view.sent
+    assert view.sent["frames"] == before["frames"], view.sent  # idle thumbnails: every 2 s
+    assert view.sent["text"] - before["text"] <= 4, view.sent  # the read-out at most 2 Hz
+    # A real motion goes out at once: the beam, and the thumbnails once the spot moved.
+    time.sleep(0.25)
+    view.update(mirror_rad=q0 + 1e-3, frames=frames, spots={"left": (330.0, 240.0),
+                                                            "right": None})
+    assert view.sent["geometry"] == before["geometry"] + 1
+    assert view.sent["frames"] == before["frames"] + 1
+    R = vtf.SO3(np.array(view.steering_mirror.wxyz, float)).as_matrix()
+    np.testing.assert_allclose(R[:, 2], view.rig.steering.w_normal(q0 + 1e-3), atol=1e-9)

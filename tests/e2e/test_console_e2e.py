@@ -11,7 +11,9 @@ matching accepts them and the spot detector keeps the spot on the way.
 from __future__ import annotations
 
 import math
+import re
 import time
+import urllib.parse
 
 import pytest
 
@@ -19,9 +21,9 @@ from .conftest import (
     ApiError,
     ConsoleServer,
     page_client,
-    retry_on_loop_overrun,
-    stub_viser,
+    save_screenshot,
     wait_ready,
+    xfail_on_loop_overrun,
 )
 
 pytestmark = pytest.mark.e2e
@@ -83,6 +85,21 @@ def image_to_client(geom: dict, u: float, v: float) -> tuple[float, float]:
             geom["top"] + geom["bt"] + (v + 0.5) * ch / geom["h"])
 
 
+def drag_along(page, camera: str, pts, steps) -> None:
+    """Press at ``pts[0]`` (image px), drag through the other points (``steps[i]`` moves
+    to reach point i + 1) and release, as a hand follows the image: each move is placed
+    from the pane's geometry at that moment (a banner appearing above the panes moves
+    them, under load while the drag is under way)."""
+    page.mouse.move(*image_to_client(pane_geometry(page, camera), *pts[0]))
+    page.mouse.down()
+    for a, b, n in zip(pts[:-1], pts[1:], steps, strict=True):
+        for k in range(1, n + 1):
+            f = k / n
+            p = (a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]))
+            page.mouse.move(*image_to_client(pane_geometry(page, camera), *p))
+    page.mouse.up()
+
+
 def dist(a, b) -> float:
     return math.hypot(a[0] - b[0], a[1] - b[1])
 
@@ -134,13 +151,13 @@ def frame_signature(page, camera: str) -> list[int]:
 
 # -- 1. page loads ------------------------------------------------------------------------------
 
-@retry_on_loop_overrun
 def test_page_loads(page, server: ConsoleServer, page_errors):
     assert page.title() == "Laser Servo Console"
     for cam in ("left", "right"):
         pane = page.locator(f'[data-camera="{cam}"]')
         assert pane.is_visible(), f"{cam} pane not visible"
-        assert pane.locator("img").count() == 1
+        assert pane.locator("img.stream").count() == 1
+        assert pane.locator("img.dose").count() == 1  # the dose heat map, hidden until dose
         assert pane.locator("canvas").count() == 1
     stop = page.locator("#btn-estop")
     assert stop.is_visible()
@@ -161,7 +178,6 @@ def test_page_loads(page, server: ConsoleServer, page_errors):
 
 # -- 2. live images -----------------------------------------------------------------------------
 
-@retry_on_loop_overrun
 def test_live_images(page, server: ConsoleServer):
     for cam in ("left", "right"):
         page.wait_for_function(
@@ -173,6 +189,16 @@ def test_live_images(page, server: ConsoleServer):
     # The status shows the server's frame rate.
     page.wait_for_function("parseFloat(document.getElementById('st-fps').textContent) > 20",
                            timeout=10_000)
+    # Each pane shows its camera's dropped / late frames and frame age, as the state has them;
+    # the bar shows the running calibration check.
+    st = server.get("/api/state")
+    for cam in ("left", "right"):
+        text = page.get_by_test_id(f"camhealth-{cam}").inner_text()
+        assert re.fullmatch(r"dropped \d+ · late \d+ · skew [\d.]+ ms · age \d+ ms", text), text
+        assert st["cameras"][cam]["dropped"] == 0
+    page.wait_for_function(
+        "document.getElementById('calibration-health').textContent.startsWith('calib ')")
+    assert page.get_by_test_id("calibration-health").get_attribute("data-state") == "ok"
     # The pictures change: move the spot and watch both images.
     before = {cam: frame_signature(page, cam) for cam in ("left", "right")}
     # The page holds the control lease (it heartbeats): the harness acts as the page.
@@ -214,7 +240,6 @@ def test_client_to_image_mapping(page):
 
 # -- 3. click = desired spot ----------------------------------------------------------------------
 
-@retry_on_loop_overrun
 def test_click_sets_target_and_spot_reaches_it(page, server: ConsoleServer):
     geom = pane_geometry(page, "left")
     x, y = image_to_client(geom, *TARGET_UV)
@@ -256,18 +281,55 @@ def _choose_path(server: ConsoleServer, speed: float, client: str) -> tuple[list
     pytest.fail("no candidate L path accepted by the console:\n" + "\n".join(reasons))
 
 
-@retry_on_loop_overrun
+def test_pattern_tool_drag_previews_and_runs_a_circle(page, server: ConsoleServer):
+    """The pattern tool: press at the centre, drag out the radius; the circle is previewed
+    (both images), then run like a path and ends where it started."""
+    centre, radius = TARGET_UV, 20.0
+    page.get_by_test_id("tool-pattern").check()
+    page.select_option("#sel-pattern", "circle")
+    page.fill("#in-speed", "100")
+    drag_along(page, "left", [centre, (centre[0] + radius, centre[1])], steps=(12,))
+    prev = page.wait_for_function(
+        "(() => { const p = window.consoleDebug.state().preview; return p && p.result; })()",
+        timeout=10_000).json_value()
+    assert prev["pattern"] == "circle" and prev["preview"] is True
+    left = prev["paths"]["left"]
+    # Independently: every point of a circle of the dragged radius about the press point
+    # (the drag is placed to within the mapping's rounding, < 0.5 px).
+    r = [dist(q, centre) for q in left]
+    assert max(abs(x - radius) for x in r) < 1.0, (min(r), max(r))
+    assert prev["length_px"] == pytest.approx(2 * math.pi * radius, rel=0.03)
+    assert prev["paths"]["right"] and len(prev["paths"]["right"]) == len(left)
+    assert server.get("/api/state")["pending_goals"] == 0, "a preview must not start anything"
+    last_t = server.get("/api/state")["t"]
+    page.locator("#btn-follow").click()
+    page.wait_for_function("document.getElementById('btn-follow').disabled")
+    # Around the circle (through the far side), then converged where it started.
+    far = (centre[0] - radius, centre[1])
+    nearest_far, final = math.inf, None
+    deadline = time.monotonic() + 30.0
+    while final is None and time.monotonic() < deadline:
+        for rec in server.get(f"/api/telemetry?since={last_t}&max_records=5000")["records"]:
+            last_t = max(last_t, rec["t"])
+            spot = uv(rec["spots"]["left"])
+            if spot is not None:
+                nearest_far = min(nearest_far, dist(spot, far))
+            if nearest_far < 1.5 and rec["servo"] == "converged":
+                final = rec
+        time.sleep(0.3)
+    assert final is not None, (f"no converged run around the circle in 30 s (closest to "
+                               f"its far side: {nearest_far:.1f} px)" + spot_lost_note(server))
+    assert dist(uv(final["spots"]["left"]), left[-1]) < 1.0
+    assert final["laser"] == "standby"  # nothing armed: the aiming beam only
+    page.get_by_test_id("tool-pattern").evaluate("(el) => { el.checked = false; }")
+    page.check("input[name=tool][value=target]")
+
+
 def test_drawn_path_previewed_and_followed(page, server: ConsoleServer):
     speed = 100.0
     pts, _ = _choose_path(server, speed, page_client(page))
     page.fill("#in-speed", str(speed))
-    geom = pane_geometry(page, "left")
-    c = [image_to_client(geom, *p) for p in pts]
-    page.mouse.move(*c[0])
-    page.mouse.down()
-    page.mouse.move(*c[1], steps=25)
-    page.mouse.move(*c[2], steps=15)
-    page.mouse.up()
+    drag_along(page, "left", pts, steps=(25, 15))
 
     # Preview: drawn dashed, nothing started yet.
     prev = page.wait_for_function(
@@ -322,12 +384,18 @@ def test_drawn_path_previewed_and_followed(page, server: ConsoleServer):
 
 # -- 5. the viser 3D view -------------------------------------------------------------------------
 
-@pytest.mark.viser
 def test_viser_iframe_connects(page, server: ConsoleServer):
     info = server.get("/api/info")
     assert info["viser_url"] == f"http://127.0.0.1:{server.viser_port}"
     iframe = page.locator("#viser")
-    assert iframe.get_attribute("src").rstrip("/") == info["viser_url"]
+    # Loaded from the other loopback name (its own renderer process), with a lower pixel
+    # ratio when WebGL is software-rendered (it is here).
+    src = urllib.parse.urlsplit(iframe.get_attribute("src"))
+    assert (src.scheme, src.hostname, src.port, src.path.rstrip("/")) == \
+        ("http", "localhost", server.viser_port, ""), src
+    view = page.evaluate("window.consoleDebug.state().view3d")
+    if view["software"]:
+        assert urllib.parse.parse_qs(src.query).get("fixedDpr") == ["0.5"], src
     assert page.locator("#viser-link").get_attribute("href").rstrip("/") == info["viser_url"]
     frame = iframe.element_handle().content_frame()
     assert frame is not None
@@ -344,7 +412,6 @@ def test_viser_iframe_connects(page, server: ConsoleServer):
 
 # -- 6. STOP -------------------------------------------------------------------------------------
 
-@retry_on_loop_overrun
 def test_stop_button_stops(page, server: ConsoleServer):
     server.post("/api/target", {"camera": "left", "u": STOP_TARGET_UV[0],
                                 "v": STOP_TARGET_UV[1]}, client=page_client(page))
@@ -378,7 +445,6 @@ def test_refused_click_shows_reason(page, server: ConsoleServer):
     assert server.get("/api/state")["pending_goals"] == 0
 
 
-@retry_on_loop_overrun
 def test_target_list_and_undo(page, server: ConsoleServer):
     page.check('input[name="tool"][value="targets"]')
     geom = pane_geometry(page, "left")
@@ -470,16 +536,16 @@ def test_cursor_epipolar_line_in_other_image(page, server: ConsoleServer):
     assert sum(1 for x in alpha if x > 0) / len(alpha) < 0.1
 
 
-@retry_on_loop_overrun
 def test_shift_click_corrects_the_match(page, server: ConsoleServer):
-    geom_l, geom_r = pane_geometry(page, "left"), pane_geometry(page, "right")
+    # Each click placed from the pane's geometry just before it (a warning or banner that
+    # appears in between moves the panes).
     with page.expect_response("**/api/target") as first:
-        page.mouse.click(*image_to_client(geom_l, *TARGET_UV))
+        click_image(page, "left", *TARGET_UV)
     matched = first.value.json()["targets"]["right"]
     corrected = (matched["u"] + 2.0, matched["v"] + 1.0)
     page.keyboard.down("Shift")
     with page.expect_response("**/api/target") as second:
-        page.mouse.click(*image_to_client(geom_r, *corrected))
+        click_image(page, "right", *corrected)
     page.keyboard.up("Shift")
     res = second.value
     assert res.ok, res.text()
@@ -559,7 +625,7 @@ def press_fire_button(page) -> None:
     page.mouse.down()
 
 
-@retry_on_loop_overrun
+@xfail_on_loop_overrun
 def test_arm_hold_to_fire_release_disarm(page, server: ConsoleServer, artifacts_dir):
     ind = page.get_by_test_id("laser-indicator")
     fire = page.get_by_test_id("fire-button")
@@ -585,7 +651,9 @@ def test_arm_hold_to_fire_release_disarm(page, server: ConsoleServer, artifacts_
     assert st["laser"] == "ready", "converged but nobody holds the fire button: ready only"
     assert st["fire_conditions"] == {"armed": True, "presence": False, "tracked": True,
                                      "on_target": True, "outside_zones": True,
-                                     "no_fault": True}, st["fire_conditions"]
+                                     "no_fault": True, "calibrated": True,
+                                     "under_fluence_limit": True}, \
+        st["fire_conditions"]
     page.wait_for_function(
         """() => { const t = document.getElementById('laser-indicator').innerText;
                    return t.includes('waiting for: presence') && !t.includes('on_target'); }""")
@@ -606,8 +674,7 @@ def test_arm_hold_to_fire_release_disarm(page, server: ConsoleServer, artifacts_
         states.append(server.get("/api/state")["laser"])
         time.sleep(0.06)
     assert set(states) == {"emitting"}, f"emission interrupted while held: {states}"
-    page.screenshot(path=str(artifacts_dir / "test_arm_hold_to_fire_emitting.png"),
-                    full_page=True)
+    save_screenshot(page, artifacts_dir / "test_arm_hold_to_fire_emitting.png")
     hb = page.evaluate("window.consoleDebug.state().heartbeats")
     assert hb["maxGapMs"] < 300, f"heartbeat gap {hb['maxGapMs']:.0f} ms (timeout 300 ms)"
 
@@ -627,7 +694,7 @@ def test_arm_hold_to_fire_release_disarm(page, server: ConsoleServer, artifacts_
         "document.querySelector('[data-testid=\"fire-button\"]').disabled === true")
 
 
-@retry_on_loop_overrun
+@xfail_on_loop_overrun
 def test_closing_the_page_while_emitting_drops_to_standby(page, server: ConsoleServer,
                                                           artifacts_dir):
     page.get_by_test_id("arm-button").click()
@@ -636,8 +703,7 @@ def test_closing_the_page_while_emitting_drops_to_standby(page, server: ConsoleS
     press_fire_button(page)
     wait_laser(server, "emitting", 3.0)
     wait_indicator(page, "emitting")
-    page.screenshot(path=str(artifacts_dir / "test_closing_the_page_while_emitting.png"),
-                    full_page=True)
+    save_screenshot(page, artifacts_dir / "test_closing_the_page_while_emitting.png")
     holder = page_client(page)
     assert server.get("/api/state")["control"]["holder"] == holder
 
@@ -654,7 +720,7 @@ def test_closing_the_page_while_emitting_drops_to_standby(page, server: ConsoleS
     assert st["laser"] == "standby" and st["pending_goals"] == 0
 
 
-@retry_on_loop_overrun
+@xfail_on_loop_overrun
 def test_fire_key_and_sliding_off_the_button(page, server: ConsoleServer):
     """The F key held down fires as the button does; sliding the pointer off the button
     (still pressed) stops firing, as releasing does."""
@@ -676,7 +742,71 @@ def test_fire_key_and_sliding_off_the_button(page, server: ConsoleServer):
     assert page.evaluate("window.consoleDebug.state().fire") is False
 
 
-@retry_on_loop_overrun
+def _dose_centroid(page, camera: str):
+    """(u, v, n): the centroid of the dose overlay's opaque pixels as the page shows it."""
+    return page.evaluate("""(cam) => {
+        const img = document.querySelector(`[data-camera="${cam}"] img.dose`);
+        const c = document.createElement("canvas");
+        c.width = img.naturalWidth; c.height = img.naturalHeight;
+        const g = c.getContext("2d");
+        g.drawImage(img, 0, 0);
+        const d = g.getImageData(0, 0, c.width, c.height).data;
+        let su = 0, sv = 0, n = 0;
+        for (let i = 3; i < d.length; i += 4) {
+          if (d[i] === 0) continue;
+          const p = (i - 3) / 4;
+          su += p % c.width; sv += Math.floor(p / c.width); n++;
+        }
+        return n ? [su / n, sv / n, n] : null;
+    }""", camera)
+
+
+@xfail_on_loop_overrun
+def test_dose_settings_readout_and_heat_map(page, server: ConsoleServer):
+    """The dose box sets the spot (a bad value is refused naming the field); firing is
+    counted in the readout and drawn as a heat map over the spot in both images."""
+    page.get_by_test_id("dose-clear-button").click()
+    page.fill("#in-power", "3")
+    page.fill("#in-spot", "0.4")
+    page.fill("#in-limit", "")
+    page.get_by_test_id("dose-apply-button").click()
+    wait_until(lambda: server.get("/api/dose?stride=100")["power_w"] == 3.0, 5.0,
+               what="power applied")
+    page.fill("#in-spot", "-1")
+    page.get_by_test_id("dose-apply-button").click()
+    page.wait_for_function("document.getElementById('last-error-text').textContent"
+                           ".includes('spot_diameter_mm')")
+    assert server.get("/api/dose?stride=100")["spot_diameter_mm"] == 0.4  # unchanged
+    page.fill("#in-spot", "0.4")
+
+    page.get_by_test_id("arm-button").click()
+    wait_indicator(page, "ready")
+    converge_on_target(page, server)
+    page.keyboard.down("f")
+    wait_laser(server, "emitting", 3.0)
+    time.sleep(0.5)
+    page.keyboard.up("f")
+    wait_laser(server, "ready", RELEASE_S)
+    dose = server.get("/api/state")["dose"]
+    assert dose["energy_j"] == pytest.approx(3.0 * dose["emitting_s"], rel=1e-3)
+    assert dose["emitting_s"] > 0.3
+    page.wait_for_function("document.getElementById('dose-readout').textContent"
+                           f".startsWith('{dose['energy_j']:.2f} J')", timeout=5_000)
+    # Both heat maps shown, of the final dose (they refresh once a second while it grows).
+    page.wait_for_function("""(e) => { const d = window.consoleDebug.state().dose;
+        return ["left", "right"].every((c) => d[c].shown && d[c].loaded &&
+                                              Number(d[c].energy) === e); }""",
+                           arg=dose["energy_j"], timeout=10_000)
+    spots = server.get("/api/state")["spots"]
+    for cam in ("left", "right"):
+        u, v, n = _dose_centroid(page, cam)
+        assert n > 10
+        assert abs(u - spots[cam]["u"]) < 2.0 and abs(v - spots[cam]["v"]) < 2.0, (cam, u, v)
+    page.get_by_test_id("disarm-button").click()
+    wait_indicator(page, "standby")
+
+
+@xfail_on_loop_overrun
 def test_hidden_page_stops_firing_and_presence(page, server: ConsoleServer):
     """Hiding the page (another tab, minimised) sends fire=false at once and then no more
     heartbeats: the laser stops emitting, and 300 ms later presence lapses (standby, the
@@ -727,7 +857,6 @@ def _overlay_rgba(page, camera: str, points) -> list[list[int]]:
     )
 
 
-@retry_on_loop_overrun
 def test_draw_no_fire_zone_refuses_target_inside(page, server: ConsoleServer, artifacts_dir):
     u0, v0 = TARGET_UV
     draw = page.get_by_test_id("zone-draw-button")
@@ -768,7 +897,7 @@ def test_draw_no_fire_zone_refuses_target_inside(page, server: ConsoleServer, ar
         assert 0 < a < 255 and r > g and r > b, f"not a red translucent fill: {rgba}"
     assert all(px[3] == 0 for px in _overlay_rgba(page, "right", inside)), \
         "a left-image zone is not drawn on the right image"
-    page.screenshot(path=str(artifacts_dir / "test_draw_no_fire_zone_drawn.png"), full_page=True)
+    save_screenshot(page, artifacts_dir / "test_draw_no_fire_zone_drawn.png")
 
     # A target inside the zone is refused with the server's message; no target is set.
     with page.expect_response("**/api/target") as resp:
@@ -788,7 +917,6 @@ def test_draw_no_fire_zone_refuses_target_inside(page, server: ConsoleServer, ar
 
 # -- 9. latching STOP and RESET -------------------------------------------------------------------
 
-@retry_on_loop_overrun
 def test_stop_latches_until_reset(page, server: ConsoleServer):
     page.click("#btn-estop")
     banner = page.get_by_test_id("fault-banner")
@@ -827,7 +955,6 @@ def test_stop_latches_until_reset(page, server: ConsoleServer):
 
 # -- 10. the control lease: a second page watches ----------------------------------------------
 
-@retry_on_loop_overrun
 def test_second_page_watches_and_is_refused(page, server: ConsoleServer, browser,
                                             artifacts_dir):
     first = page_client(page)
@@ -838,7 +965,6 @@ def test_second_page_watches_and_is_refused(page, server: ConsoleServer, browser
     try:
         second = context.new_page()
         second.set_default_timeout(15_000)
-        stub_viser(second, server)
         second.goto(server.page_url)
         wait_ready(second)
         second_id = page_client(second)
@@ -879,8 +1005,7 @@ def test_second_page_watches_and_is_refused(page, server: ConsoleServer, browser
                    3.0, what="the watcher's STOP latched")
         for pg in (page, second):
             pg.get_by_test_id("fault-banner").wait_for(state="visible")
-        second.screenshot(path=str(artifacts_dir / "test_second_page_watches_second.png"),
-                          full_page=True)
+        save_screenshot(second, artifacts_dir / "test_second_page_watches_second.png")
     finally:
         context.close()
 

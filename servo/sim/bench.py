@@ -1,8 +1,8 @@
-"""Simulated bench: rig + mirror driver + cameras, behind the same interface as hardware.
+"""Simulated bench: rig + mirror driver + cameras, behind the same protocols as hardware.
 
-The servo loop only calls :meth:`SimulatedBench.grab`, :attr:`SimulatedBench.driver`,
-:meth:`SimulatedBench.m_z` and :meth:`SimulatedBench.advance`; ground truth
-(:meth:`SimulatedBench.truth`) is for tests and figures only.
+:class:`SimulatedBench` is a :class:`servo.devices.Bench` (the loop uses only that) and a
+:class:`servo.devices.GroundTruth` (:meth:`SimulatedBench.ideal_spots`,
+:meth:`SimulatedBench.truth`: for tests, figures and geometry-only runs).
 """
 
 from __future__ import annotations
@@ -13,14 +13,47 @@ from typing import Literal
 
 import numpy as np
 
-from .calibration import Calibration, calibrate, calibration_angles
-from .detect import SpotDetector
+from ..calibration import Calibration, calibrate, calibration_angles
+from ..detect import SpotDetector
+from ..devices import CameraStats, Frame
+from .laser import SimulatedTreatmentLaser
 from .mirror import DriverConfig, SimulatedMirrorDriver
 from .render import CameraRenderer, RenderConfig
 from .rig import BeamTrace, Rig, SpotView, table2_rig
-from .safety import SimulatedTreatmentLaser
 
-__all__ = ["SimulatedBench"]
+__all__ = ["SimulatedBench", "SimulatedCameras"]
+
+
+class SimulatedCameras:
+    """The simulated bench's cameras as a :class:`servo.devices.CameraSet` (frames rendered
+    at the mirror's present angles; stamps and ages in bench time)."""
+
+    def __init__(self, bench: SimulatedBench) -> None:
+        self._bench = bench
+
+    @property
+    def camera_names(self) -> list[str]:
+        return list(self._bench.rig.cameras)
+
+    def image_size_px(self, camera: str) -> tuple[int, int]:
+        cam = self._bench.rig.cameras[camera]
+        return (cam.width_px, cam.height_px)
+
+    def intrinsics(self, camera: str) -> np.ndarray:
+        return self._bench.rig.cameras[camera].K
+
+    def grab(self) -> dict[str, Frame]:
+        return self._bench._grab()
+
+    def frame_ages_s(self) -> dict[str, float]:
+        b = self._bench
+        return {c: b.time_s - t for c, (t, _) in b._last.items()}
+
+    def stats(self) -> dict[str, CameraStats]:
+        return {c: CameraStats(frames=self._bench._seq.get(c, 0)) for c in self.camera_names}
+
+    def close(self) -> None:
+        """Nothing to release."""
 
 
 class SimulatedBench:
@@ -28,11 +61,17 @@ class SimulatedBench:
 
     Parameters
     ----------
-    rig : the geometry (default :func:`servo.rig.table2_rig`).
+    rig : the geometry (default :func:`servo.sim.rig.table2_rig`).
     render : image formation settings; ``None`` skips rendering (geometry-only runs, where
         :meth:`grab` returns no images and :meth:`ideal_spots` gives exact pixels).
     driver_config : the tip/tilt chain.
     initial_rad : starting mirror angles.
+    camera_fps : frames per second of the simulated cameras (bench time). ``None``: a new
+        frame at every :meth:`grab` (the paper's simulation: a camera as fast as the loop).
+        With a rate, :meth:`grab` between two exposures returns the last frames again (the
+        same arrays), as a real camera slower than the loop does; the loop then reuses
+        its detection. The console uses this so that the 2 ms loop keeps its period on a
+        small machine.
     """
 
     def __init__(
@@ -43,7 +82,12 @@ class SimulatedBench:
         driver_config: DriverConfig | None = None,
         initial_rad: Sequence[float] = (0.0, 0.0),
         surface: Literal["plane", "sphere"] = "plane",
+        camera_fps: float | None = None,
     ) -> None:
+        if camera_fps is not None and not (np.isfinite(camera_fps) and camera_fps > 0):
+            raise ValueError(f"camera_fps must be positive and finite, got {camera_fps!r}")
+        self.camera_fps = camera_fps
+        self._next_exposure_s = 0.0
         self.rig = rig if rig is not None else table2_rig(surface=surface)
         self.driver = SimulatedMirrorDriver(driver_config or DriverConfig(),
                                             tuple(float(a) for a in initial_rad))
@@ -57,13 +101,31 @@ class SimulatedBench:
         self.laser_on = True  # the aiming beam
         self.treatment = SimulatedTreatmentLaser()  # gated by the loop's interlock
         self._last: dict[str, tuple[float, object]] = {}  # camera -> (stamp_s, frame/spot)
+        self._seq: dict[str, int] = {}
+        self.cameras = SimulatedCameras(self)
+        self.name = "simulated Table II bench"
 
     @property
+    def kinematics(self):
+        """The steering mirror's tip/tilt model (:class:`servo.mirror.TipTiltGeometry`)."""
+        return self.rig.steering
+
+    # Conveniences for scripts and tests (the loop goes through :attr:`cameras`).
+    @property
     def camera_names(self) -> list[str]:
-        return list(self.rig.cameras)
+        return self.cameras.camera_names
 
     def intrinsics(self, camera: str) -> np.ndarray:
-        return self.rig.cameras[camera].K
+        return self.cameras.intrinsics(camera)
+
+    def move_tissue_mm(self, offset_mm: float) -> None:
+        """Shift the tissue along its normal by ``offset_mm`` from where it is (a calibration
+        target moved to another depth)."""
+        self.rig = copy.copy(self.rig)
+        self.rig.tissue = self.rig.tissue.shifted(float(offset_mm))
+        if self.render_config is not None:
+            self.renderers = {c: CameraRenderer(self.rig, c, self.render_config)
+                              for c in self.rig.cameras}
 
     def m_z(self) -> np.ndarray:
         """Beam direction (3,) in the mirror frame from the driver's measured angles: the
@@ -83,10 +145,6 @@ class SimulatedBench:
         self._last[camera] = (self.time_s, value)
         return value
 
-    def frame_ages_s(self) -> dict[str, float]:
-        """Age (s, bench time) of the last frame delivered per camera."""
-        return {c: self.time_s - t for c, (t, _) in self._last.items()}
-
     def ideal_spots(self) -> dict[str, np.ndarray | None]:
         """Exact spot pixels per camera (None when not visible): a perfect detector."""
         _, views = self.truth()
@@ -94,22 +152,37 @@ class SimulatedBench:
             v.uv_px if v.visible and c not in self.occluded and self.laser_on else None))
             for c, v in views.items()}
 
-    def grab(self) -> dict[str, np.ndarray]:
+    def _new_frame(self, camera: str, image: np.ndarray) -> Frame:
+        self._seq[camera] = self._seq.get(camera, 0) + 1
+        return Frame(image, self.time_s, self._seq[camera])
+
+    def _grab(self) -> dict[str, Frame]:
         """One frame per camera at the current mirror position."""
         if not self.renderers:
             return {}
+        if self.camera_fps is not None:
+            if self.time_s + 1e-9 < self._next_exposure_s and set(self._last) >= set(
+                    self.renderers):
+                return {c: self._last[c][1] for c in self.renderers}  # no new exposure yet
+            self._next_exposure_s = max(self._next_exposure_s + 1.0 / self.camera_fps,
+                                        self.time_s)
         _, views = self.truth()
         out = {}
         for c, r in self.renderers.items():
             show = self.laser_on and c not in self.occluded
-            out[c] = self._fresh(c, lambda r=r, c=c, show=show: r.render(views[c] if show
-                                                                          else None))
+            out[c] = self._fresh(c, lambda r=r, c=c, show=show: self._new_frame(
+                c, r.render(views[c] if show else None)))
         return out
 
     def advance(self, dt_s: float) -> None:
         self.driver.advance(dt_s)
         self.treatment.advance(dt_s)
         self.time_s += dt_s
+
+    def close(self) -> None:
+        """Laser off, mirror held (the simulated devices have nothing to release)."""
+        self.treatment.set_emission(False)
+        self.driver.hold()
 
     def settle(self, duration_s: float = 0.05, dt_s: float = 0.002) -> None:
         """Let ``duration_s`` pass, longer if needed (up to 2 s) for the rate-limited mirror
@@ -153,11 +226,11 @@ class SimulatedBench:
             b.driver.command_angles(q)
             b.settle()
             if b.renderers:
-                frames = b.grab()
+                frames = b.cameras.grab()
                 seen = {}
-                for c, img in frames.items():
+                for c, frame in frames.items():
                     det.reset()
-                    s = det.detect(img)
+                    s = det.detect(frame.image)
                     seen[c] = None if s is None else np.array([s.u, s.v])
             else:
                 seen = b.ideal_spots()

@@ -1,6 +1,6 @@
 """Soak test of the running console: a simulated surgeon for minutes; prints a JSON summary.
 
-    python -m app.soak --seconds 600 [--seed N] [--json] [--tracemalloc]
+    python -m tools.soak --seconds 600 [--seed N] [--json] [--tracemalloc]
 
 What runs:
 
@@ -53,7 +53,6 @@ import multiprocessing
 import random
 import secrets
 import shutil
-import socket
 import statistics
 import sys
 import tempfile
@@ -68,16 +67,15 @@ from typing import Any
 import cv2
 import httpx
 import numpy as np
-import uvicorn
 from websockets.sync.client import connect
 
+from app.api import create_app
+from app.runtime import Console, ConsoleOptions
 from servo import recording
 from servo.reach import field_of_view_mask
+from tests._net import UvicornThread, free_port
 
-from .api import create_app
-from .runtime import Console, ConsoleOptions
-
-__all__ = ["SurgeonProcess", "UvicornThread", "lit_mask", "main", "rss_mb", "run"]
+__all__ = ["SurgeonProcess", "lit_mask", "main", "rss_mb", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -100,12 +98,6 @@ def rss_mb() -> float:
 def _loadavg() -> list[float]:
     with open("/proc/loadavg") as f:
         return [float(x) for x in f.read().split()[:3]]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def lit_mask(image: np.ndarray, *, border_px: int = BORDER_PX,
@@ -144,29 +136,6 @@ class _Stats:
                 self.server_errors.append(f"{kind} -> {status}: {detail[:300]}")
             elif not isinstance(status, int):
                 self.errors.append(f"{kind}: {detail[:300]}")
-
-
-class UvicornThread:
-    """uvicorn serving ``app`` on 127.0.0.1:port in a background thread."""
-
-    def __init__(self, app: Any, port: int) -> None:
-        config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                                lifespan="off", ws_max_size=1 << 20)
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
-
-    def __enter__(self) -> UvicornThread:
-        self.thread.start()
-        t0 = time.monotonic()
-        while not self.server.started:
-            if not self.thread.is_alive() or time.monotonic() - t0 > 10:
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.01)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=10)
 
 
 class Surgeon:
@@ -506,7 +475,7 @@ def run(seconds: float = 600.0, *, seed: int = 0, warmup_frac: float = 0.1,
     stall_s = 0.0
     failures: list[str] = []
     console = Console(ConsoleOptions(mode="stereo", db_path=str(db)))
-    port = _free_port()
+    port = free_port()
     app = create_app(console, token=token, allowed_hosts=["127.0.0.1"])
     if trace_memory:
         tracemalloc.start()
@@ -542,7 +511,7 @@ def run(seconds: float = 600.0, *, seed: int = 0, warmup_frac: float = 0.1,
                                                     2)
                     samples.append(sample)
                     if progress:
-                        print(json.dumps(sample), file=sys.stderr, flush=True)
+                        print(json.dumps(sample, allow_nan=False), file=sys.stderr, flush=True)
                     if clock != last_clock:
                         last_clock, last_advance = clock, now
                     stall_s = max(stall_s, now - last_advance)
@@ -653,7 +622,7 @@ def run(seconds: float = 600.0, *, seed: int = 0, warmup_frac: float = 0.1,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m app.soak", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m tools.soak", description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=600.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print only the JSON summary")
@@ -665,10 +634,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     summary = run(args.seconds, seed=args.seed, trace_memory=args.tracemalloc,
                   progress=args.progress)
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary, allow_nan=False))
     else:
         for k, v in summary.items():
-            print(f"{k}: {json.dumps(v)}")
+            print(f"{k}: {json.dumps(v, allow_nan=False)}")
     return 0 if summary["ok"] else 1
 
 

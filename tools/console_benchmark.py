@@ -1,6 +1,6 @@
 """Benchmarks of the running console; prints one JSON object.
 
-    python -m app.bench [--seconds 5]
+    python -m tools.console_benchmark [--seconds 5]
 
 Starts ``python -m app`` (simulated stereo bench, no 3D view unless ``--viser``) on free
 ports, then measures: click-to-first-motion latency (``POST /api/target`` until the mirror
@@ -14,7 +14,6 @@ import argparse
 import json
 import os
 import secrets
-import socket
 import subprocess
 import sys
 import tempfile
@@ -27,13 +26,9 @@ import httpx
 import numpy as np
 from websockets.sync.client import connect
 
+from tests._net import free_port
+
 __all__ = ["main"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -59,10 +54,10 @@ def _mjpeg_fps(base: str, token: str, camera: str, seconds: float, out: dict) ->
 
 
 def run(seconds: float = 5.0, *, viser: bool = False, record: bool = True) -> dict:
-    port = _free_port()
+    port = free_port()
     token = secrets.token_urlsafe(12)
     cmd = [sys.executable, "-m", "app", "--port", str(port), "--token", token]
-    cmd += ["--viser-port", str(_free_port())] if viser else ["--no-viser"]
+    cmd += ["--viser-port", str(free_port())] if viser else ["--no-viser"]
     tmp = tempfile.TemporaryDirectory(prefix="laser-bench-")  # never the user's sessions
     cmd += ["--db", str(Path(tmp.name) / "bench.sqlite")] if record else ["--no-record"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -149,7 +144,7 @@ def run(seconds: float = 5.0, *, viser: bool = False, record: bool = True) -> di
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m app.bench", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m tools.console_benchmark", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=5.0, help="length of each measurement")
     ap.add_argument("--viser", action="store_true", help="also run the 3D view")
@@ -158,7 +153,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.seconds > 0:
         ap.error("--seconds must be positive")
-    print(json.dumps(run(args.seconds, viser=args.viser, record=not args.no_record), indent=2))
+    summary = run(args.seconds, viser=args.viser, record=not args.no_record)
+    print(json.dumps(summary, indent=2, allow_nan=False))
     return 0
 
 

@@ -1,6 +1,6 @@
 """Benchmarks of the servo engine; prints one JSON object.
 
-    python -m servo.bench [--quick]
+    python -m tools.engine_benchmark [--quick]
 
 Measures on this machine: control-law time per call (mono, stereo), spot detection time
 per 640x480 frame (full frame and ROI), render time per frame, the whole simulated stereo
@@ -20,12 +20,13 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from .control import MonoGeodesicLaw, StereoEpipolarLaw
-from .detect import SpotDetector
-from .geometry import pixels2bearings
-from .loop import LoopConfig, ServoLoop
-from .render import RenderConfig
-from .sim import SimulatedBench
+from servo.control import MonoGeodesicLaw, StereoEpipolarLaw
+from servo.detect import SpotDetector
+from servo.dose import DoseTracker, SpotModel, fluence_overlay_rgba
+from servo.geometry import pixels2bearings, transform_points
+from servo.loop import LoopConfig, ServoLoop
+from servo.sim import SimulatedBench
+from servo.sim.render import RenderConfig
 
 __all__ = ["main", "run_benchmarks"]
 
@@ -83,11 +84,19 @@ def bench_detection(bench: SimulatedBench, rng: np.random.Generator, n_frames: i
     frames = [r.render(v["left"]) for v in views]
     truth = np.array([v["left"].uv_px for v in views])
     det = SpotDetector()
-    errs = []
+    errs = []  # of the spots found; a missed spot is counted, not given an infinite error
+    missed = 0
     for img, uv in zip(frames, truth, strict=True):
         s = det.detect_full(img)
-        errs.append(np.inf if s is None else float(np.hypot(s.u - uv[0], s.v - uv[1])))
+        if s is None:
+            missed += 1
+        else:
+            errs.append(float(np.hypot(s.u - uv[0], s.v - uv[1])))
     errs_a = np.array(errs)
+
+    def stat(fn: Callable[[np.ndarray], float]) -> float | None:
+        return round(float(fn(errs_a)), 4) if len(errs_a) else None
+
     false = sum(SpotDetector().detect(r.render(None)) is not None for _ in range(50))
     i = iter(range(10**9))
     full = _time_per_call_s(lambda: det.detect_full(frames[next(i) % len(frames)]),
@@ -106,11 +115,12 @@ def bench_detection(bench: SimulatedBench, rng: np.random.Generator, n_frames: i
         "full_frame_gray_ms": round(full_gray * 1e3, 4),
         "roi_ms": round(roi * 1e3, 4),
         "tracking_roi_ms": round(tracking * 1e3, 4),
-        "accuracy_frames": int(len(errs_a)),
-        "accuracy_median_px": round(float(np.median(errs_a)), 4),
-        "accuracy_p99_px": round(float(np.percentile(errs_a, 99)), 4),
-        "accuracy_max_px": round(float(np.max(errs_a)), 4),
-        "missed_spots": int(np.sum(~np.isfinite(errs_a))),
+        "accuracy_frames": int(len(frames)),
+        # Over the spots found (None when none was): a missed spot is in missed_spots.
+        "accuracy_median_px": stat(np.median),
+        "accuracy_p99_px": stat(lambda e: np.percentile(e, 99)),
+        "accuracy_max_px": stat(np.max),
+        "missed_spots": int(missed),
         "false_spots_on_50_empty_frames": int(false),
     }
 
@@ -138,7 +148,7 @@ def bench_loop(bench: SimulatedBench, cal, n_steps: int) -> dict:
         control_s.append(loop.step().control_s)
     wall = time.perf_counter() - t0
     # A hardware loop neither renders nor ray traces: time detection on its own.
-    frames = bench.grab()
+    frames = {c: f.image for c, f in bench.cameras.grab().items()}
     dets = {c: SpotDetector() for c in frames}
     for c, img in frames.items():
         dets[c].detect(img)
@@ -151,6 +161,49 @@ def bench_loop(bench: SimulatedBench, cal, n_steps: int) -> dict:
         "detect_pair_roi_ms": round(det_pair * 1e3, 4),
         "control_and_actuate_ms": round(control * 1e3, 4),
         "hardware_budget_detect_control_actuate_ms": round((det_pair + control) * 1e3, 4),
+    }
+
+
+def bench_dose(bench: SimulatedBench, cal, n: int) -> dict:
+    """The dose on the tissue: per-step costs of :class:`servo.dose.DoseTracker` in the loop,
+    the heat-map overlay, and the metric stereo's lengths against the ray-traced truth."""
+    st = cal.stereo
+    if st is None:
+        return {"available": False}
+    tracker = DoseTracker(st, SpotModel(2.0, 0.5), max_fluence_j_cm2=1e6)
+    uv = {c: v.uv_px for c, v in bench.truth()[1].items()}
+    clock = iter(np.arange(10 ** 7) * 0.002)
+    p = tracker.position_mm(uv, stereo=True)
+    position = _time_per_call_s(lambda: tracker.position_mm(uv, stereo=True), n=n)
+    emitting = _time_per_call_s(lambda: tracker.step(p, next(clock), emitted=True), n=n)
+    limit = _time_per_call_s(lambda: tracker.blocks(0.008), n=n)
+    overlay = _time_per_call_s(lambda: fluence_overlay_rgba(tracker, "left", (640, 480)),
+                               n=10, repeats=3)
+    # Lengths: pairs of beam hits across the field, triangulated vs ray-traced.
+    rng = np.random.default_rng(7)
+    w_T_l = np.linalg.inv(bench.rig.cameras["left"].c_T_w)
+    est, true = [], []
+    for q in rng.uniform(-0.045, 0.045, (16, 2)):
+        trace, views = bench.rig.spot_views(bench.rig.steering.beam_direction(q))
+        if trace.outcome != "hit" or not all(v.visible for v in views.values()):
+            continue
+        est.append(transform_points(w_T_l, st.triangulate_mm(views["left"].uv_px,
+                                                             views["right"].uv_px)))
+        true.append(trace.virtual_spot_mm)
+    E, T = np.array(est), np.array(true)
+    dE = np.linalg.norm(E[:, None] - E[None], axis=-1)
+    dT = np.linalg.norm(T[:, None] - T[None], axis=-1)
+    far = dT > 1.0
+    true_baseline = float(np.linalg.norm(bench.rig.cameras["left"].centre_mm
+                                         - bench.rig.cameras["right"].centre_mm))
+    return {
+        "position_stereo_ms": round(position * 1e3, 4),
+        "deposit_emitting_step_ms": round(emitting * 1e3, 4),
+        "fluence_limit_check_ms": round(limit * 1e3, 4),
+        "overlay_rgba_ms": round(overlay * 1e3, 2),
+        "baseline_error_pct": round(100 * (st.baseline_mm / true_baseline - 1), 3),
+        "length_error_max_pct": round(float(np.max(np.abs(dE - dT)[far] / dT[far])) * 100, 3),
+        "length_pairs": int(far.sum() // 2),
     }
 
 
@@ -167,6 +220,7 @@ def run_benchmarks(*, quick: bool = False) -> dict:
         "detection_with_highlights": bench_detection(bench, rng, 100 if quick else 1000),
         "render": bench_render(bench, rng),
         "loop": bench_loop(bench, cal, 600 if quick else 4000),
+        "dose": bench_dose(bench, cal, 500 if quick else 5000),
         "calibration_rms_px": {c: round(cc.residual_rms_px, 4) for c, cc in
                                cal.cameras.items()},
     }
@@ -174,11 +228,11 @@ def run_benchmarks(*, quick: bool = False) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m servo.bench", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m tools.engine_benchmark", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (CI smoke run)")
     args = ap.parse_args(argv)
-    print(json.dumps(run_benchmarks(quick=args.quick), indent=2))
+    print(json.dumps(run_benchmarks(quick=args.quick), indent=2, allow_nan=False))
     return 0
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import unit
+from ..geometry import unit
 
 __all__ = ["PlanarPatch", "SphericalCap", "Surface"]
 

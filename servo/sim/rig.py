@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-from .geometry import (
+from ..geometry import (
     check_vector,
     pose_from_rotation_translation,
     pose_inverse,
@@ -29,7 +29,7 @@ from .geometry import (
     unit,
     world2image,
 )
-from .mirror import TipTiltGeometry
+from ..mirror import TipTiltGeometry
 from .surfaces import PlanarPatch, SphericalCap, Surface
 
 __all__ = [

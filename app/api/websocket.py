@@ -1,0 +1,132 @@
+"""The WebSocket ``/ws``: commands in, replies and telemetry out.
+
+``/ws?token=<token>&client=<id>[&role=main|presence]``. Every socket takes the commands of
+:data:`.commands.COMMANDS` (and ``state``) as JSON text messages and gets a reply for
+each. The ``main`` socket (default) also gets telemetry pushed at :data:`TELEMETRY_HZ`; a
+``presence`` socket (the page's heartbeat worker) gets none, only its replies. Closing
+either releases the client's control lease and ends presence at once, without waiting for
+the heartbeat timeout. Refusals close with 1008 (origin, token, client id, role).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import Literal, get_args
+
+from fastapi import APIRouter, WebSocket
+from starlette.concurrency import run_in_threadpool
+from starlette.websockets import WebSocketDisconnect, WebSocketDisconnected, WebSocketState
+
+from ..control import check_client_id
+from ..runtime import CommandError
+from .dependencies import ApiContext, context_of
+from .jsonutil import json_default
+from .security import origin_allowed, token_from, token_matches
+
+__all__ = ["ROLES", "TELEMETRY_HZ", "Role", "router"]
+
+log = logging.getLogger(__name__)
+
+TELEMETRY_HZ = 40.0
+Role = Literal["main", "presence"]
+ROLES: tuple[str, ...] = get_args(Role)
+
+router = APIRouter()
+
+
+def _telemetry_message(ctx: ApiContext, client: str) -> dict | None:
+    """The telemetry message of the last loop step (None before the first)."""
+    console = ctx.console
+    tel = console.last_telemetry()
+    if tel is None:
+        return None
+    msg = tel.to_json()
+    msg.update(type="telemetry", loop_hz=round(console.loop_hz, 1),
+               fps=round(console.fps, 1), warnings=console.warnings(),
+               pending_goals=console.loop.pending_goals,
+               law=console.loop.config.law, gain=console.loop.config.gain,
+               fault_list=[f.to_json() for f in console.loop.faults],
+               fire_conditions=console.loop.interlock.conditions.to_json(),
+               zones=console.loop.zones.to_json(), cameras=console.camera_health(),
+               calibration_health=console.calibration_health(),
+               dose=console.dose_summary(),
+               control=ctx.executor.lease.to_json(), client=client)
+    return msg
+
+
+async def _push_telemetry(ws: WebSocket, ctx: ApiContext, client: str) -> None:
+    period = 1.0 / TELEMETRY_HZ
+    last_t = None
+    while True:
+        tel = ctx.console.last_telemetry()
+        if tel is not None and tel.t_s != last_t:
+            last_t = tel.t_s
+            msg = _telemetry_message(ctx, client)
+            await ws.send_text(json.dumps(msg, allow_nan=False, default=json_default))
+        await asyncio.sleep(period)
+
+
+async def _pusher(ws: WebSocket, ctx: ApiContext, client: str) -> None:
+    try:
+        await _push_telemetry(ws, ctx, client)
+    except (WebSocketDisconnect, WebSocketDisconnected, RuntimeError, asyncio.CancelledError):
+        pass  # client gone: the receive side ends the session
+    except Exception:
+        log.exception("telemetry push failed")
+
+
+def _release_presence(ctx: ApiContext) -> None:
+    try:
+        ctx.console.release_presence()
+    except CommandError:
+        pass  # shutting down
+
+
+@router.websocket("/ws")
+async def ws_endpoint(ws: WebSocket) -> None:
+    ctx = context_of(ws)
+    if not origin_allowed(ws.headers, ctx.allowed_origins):
+        await ws.close(code=1008, reason="origin not allowed")
+        return
+    if not token_matches(token_from(ws.headers, ws.query_params), ctx.token):
+        await ws.close(code=1008, reason="missing or wrong token")
+        return
+    raw_client = ws.query_params.get("client")
+    try:
+        client = check_client_id(raw_client) if raw_client else f"ws-{next(ctx.ws_ids)}"
+    except ValueError:
+        await ws.close(code=1008, reason="bad client id")
+        return
+    role = ws.query_params.get("role", "main")
+    if role not in ROLES:
+        await ws.close(code=1008, reason=f"unknown role (one of {', '.join(ROLES)})")
+        return
+    await ws.accept()
+    pusher = asyncio.create_task(_pusher(ws, ctx, client)) if role == "main" else None
+    try:
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            raw = message.get("text")
+            if raw is None:  # a binary frame: not a command
+                await ws.close(code=1003, reason="text frames (JSON) only")
+                break
+            reply = await run_in_threadpool(ctx.executor.handle_message, raw, client)
+            await ws.send_text(json.dumps(reply, default=json_default))
+    except (WebSocketDisconnect, WebSocketDisconnected, RuntimeError):
+        pass  # the client went away, possibly while its reply was being sent
+    finally:
+        if pusher is not None:
+            pusher.cancel()
+        # The operator's page (or its heartbeat worker) is gone: do not wait for the
+        # heartbeat timeout.
+        if ctx.executor.lease.release(client):
+            await run_in_threadpool(_release_presence, ctx)
+        if ws.client_state == WebSocketState.CONNECTED:
+            try:
+                await ws.close()
+            except RuntimeError:
+                pass

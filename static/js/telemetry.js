@@ -1,0 +1,90 @@
+/* The telemetry WebSocket (/ws, ~40 Hz records) and the history the overlays and plots draw
+ * from. It also carries the page's fallback STOP / DISARM when REST fails. Heartbeats do
+ * not go over it: see presence.worker.js. */
+import { HISTORY_S, S, watching } from "./state.js";
+import { $ } from "./dom.js";
+import { get, send } from "./api.js";
+import { fireWanted, releaseFire, renderFireButton } from "./presence.js";
+import { renderSafety, setMode, settled, syncControls, updateButtons } from "./controls.js";
+
+export function connectWs() {
+  if (S.ws && (S.ws.readyState === WebSocket.OPEN || S.ws.readyState === WebSocket.CONNECTING)) return;
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  const ws = new WebSocket(`${proto}//${location.host}/ws?token=${encodeURIComponent(S.token)}` +
+                           `&client=${encodeURIComponent(S.clientId)}`);
+  S.ws = ws;
+  setConn("connecting");
+  ws.onopen = () => {
+    S.wsRetryMs = 500;
+    setConn("open");
+    renderFireButton();
+    backfill();
+  };
+  ws.onmessage = (ev) => {
+    let msg;
+    try { msg = JSON.parse(ev.data); } catch (_) { return; }
+    if (msg.type === "telemetry") onTelemetry(msg);
+  };
+  ws.onclose = (ev) => {
+    if (S.ws !== ws) return;
+    S.ws = null;
+    setConn("closed");
+    releaseFire(); // no telemetry, no trustworthy picture: let go
+    if (ev.code === 1008) {
+      // Token or origin refused: ask the REST API which one, it shows the banner.
+      send("state").catch(() => {});
+    }
+    setTimeout(connectWs, S.wsRetryMs);
+    S.wsRetryMs = Math.min(S.wsRetryMs * 2, 5000);
+  };
+}
+
+/** Close the telemetry socket without reconnecting (a new token: boot() opens a new one). */
+export function dropWs() {
+  if (S.ws) { const ws = S.ws; S.ws = null; ws.close(); }
+}
+
+/** Send a command over the WebSocket (fallback when REST fails); false if not open. */
+export function wsSend(type, id) {
+  if (!S.ws || S.ws.readyState !== WebSocket.OPEN) return false;
+  S.ws.send(JSON.stringify({ type, id }));
+  return true;
+}
+
+async function backfill() {
+  try {
+    const data = await get("telemetry", "?max_records=400");
+    const recs = (data && data.records) || [];
+    const newest = S.hist.length ? S.hist[0].t : Infinity;
+    const older = recs.filter((r) => r.t < newest);
+    S.hist = older.concat(S.hist);
+  } catch (_) { /* live telemetry is enough */ }
+}
+
+export function setConn(state) {
+  S.wsState = state;
+  const el = $("conn");
+  el.dataset.state = state;
+  el.textContent = { open: "live", connecting: "connecting", closed: "disconnected",
+                     stale: "no telemetry" }[state] || state;
+}
+
+function onTelemetry(msg) {
+  if (S.tel && msg.t < S.tel.t - 0.5) S.hist = []; // console restarted
+  S.tel = msg;
+  S.telWall = performance.now();
+  S.hist.push(msg);
+  const cut = msg.t - HISTORY_S;
+  let k = 0;
+  while (k < S.hist.length && S.hist[k].t < cut) k++;
+  if (k) S.hist.splice(0, k);
+  if (msg.mode && msg.mode !== S.mode && settled("mode", msg.mode)) setMode(msg.mode);
+  if (S.visiting && msg.pending_goals === 0) S.visiting = null;
+  if (S.active && msg.pending_goals === 0 && msg.servo !== "servoing") S.active = null;
+  syncControls(msg);
+  // Standby (disarmed, a fault, presence lost) ends a press: firing again needs a new one.
+  if (msg.laser === "standby" && fireWanted()) releaseFire();
+  if (watching() && fireWanted()) releaseFire();
+  renderSafety(msg);
+  if (S.active) updateButtons();
+}
