@@ -293,8 +293,12 @@ def test_client_killed_mid_path_stops_everything_within_a_period(console, client
         t_kill = time.monotonic()
     # The socket is closed without a goodbye: no more heartbeats, the lease goes with it.
     _wait(lambda: console.loop.laser == "standby", 2.0, "standby")
-    recs = [t for t in console.history() if t.clock_s >= t_kill - 0.1]
-    first = next(t for t in recs if t.laser == "standby")
+    # The step that dropped the laser: the first STANDBY after the emission seen above (a
+    # window before t_kill alone can reach back to the STANDBY steps before the arm).
+    hist = console.history()
+    first = next(t for prev, t in zip(hist, hist[1:], strict=False)
+                 if t.clock_s >= t_kill - 0.1 and t.laser == "standby"
+                 and prev.laser != "standby")
     # Well before the 300 ms heartbeat timeout: the disconnect itself ended presence.
     assert first.clock_s - t_kill < 0.15
     assert first.event == "heartbeat_lost"

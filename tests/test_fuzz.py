@@ -25,7 +25,8 @@ right and wrong fields, arbitrary JSON) and requires one reply each with a statu
 
 Reproducible: Hypothesis is derandomized (fixed seed per operation) and uses no example
 database. ``FUZZ_EXAMPLES=50 pytest tests/test_fuzz.py`` for a quicker run. After the
-fuzzing, the console must still be healthy (loop over 400 Hz, ``GET /api/state`` 200).
+fuzzing, the console must still be healthy (loop rate at least 70 % of what it was before
+the fuzzing, ``GET /api/state`` 200).
 """
 
 from __future__ import annotations
@@ -156,11 +157,16 @@ STATUSES: dict[str, Counter] = defaultdict(Counter)  # operation -> status -> co
 TIMES: dict[str, float] = defaultdict(float)
 
 
+BASELINE: dict[str, float] = {}  # the loop rate before the fuzzing, on this machine now
+
+
 @pytest.fixture(scope="module", autouse=True)
 def console(tmp_path_factory):
     db = tmp_path_factory.mktemp("fuzz") / "fuzz.sqlite"
     con = Console(ConsoleOptions(mode="stereo", db_path=str(db), images=False))
     con.start()
+    time.sleep(1.5)  # the loop-rate window filled before any fuzzed request
+    BASELINE["loop_hz"] = con.loop_hz
     PROXY.target = con
     yield con
     PROXY.target = None
@@ -251,7 +257,11 @@ def test_console_is_healthy_after_fuzzing(console):
         assert r.status_code == 200
         s = r.json()
     assert console.running
-    assert s["loop_hz"] > 400, s["loop_hz"]
-    assert console.loop_hz > 400
+    # Against the rate measured before the fuzzing in the same process, not a fixed figure:
+    # on a machine loaded by other jobs the loop runs slower from the start (issue 11), and
+    # what this test checks is that the fuzzing did not leave it slowed or stopped.
+    before = BASELINE["loop_hz"]
+    assert s["loop_hz"] > 0.7 * before, (s["loop_hz"], before)
+    assert console.loop_hz > 0.7 * before, (console.loop_hz, before)
     rec = console.recorder
     assert rec is not None and rec.last_error is None and rec.dropped == 0

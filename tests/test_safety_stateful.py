@@ -364,6 +364,18 @@ class LaserSafetyMachine(RuleBasedStateMachine):
             assert self.loop.laser == "standby"
 
 
+def _zone_drawn_on_the_spot_while_emitting() -> None:
+    """A fixed sequence of the machine's own rules, with the same checks after every step:
+    emitting on a target, the surgeon draws a zone on the spot and goes on holding fire."""
+    machine = LaserSafetyMachine()
+    machine.start_somewhere(q=(0.01, -0.01), n=6)
+    assert machine.loop.laser == "emitting", machine.loop.interlock.conditions
+    machine.zone_here(cam="left", on_spot=True, half=3.0, k=10)
+    machine.hold_fire(n=3)
+    machine.output_matches_state()
+    assert machine.loop.laser == "ready", machine.loop.interlock.conditions
+
+
 @pytest.mark.timeout(240)
 def test_laser_emits_only_when_every_condition_holds():
     for k in STATS:
@@ -374,7 +386,14 @@ def test_laser_emits_only_when_every_condition_holds():
                           derandomize=True, database=None, print_blob=True,
                           suppress_health_check=[HealthCheck.too_slow]),
     )
-    # Not vacuous: the laser did emit, faults did latch, zones did block emission.
-    assert STATS["emitting"] > 500, str(STATS)
-    assert STATS["faults"] > 100 and STATS["zone_blocked"] > 0, str(STATS)
     print(STATS)
+    # Not vacuous: the laser did emit and faults did latch in the generated runs.
+    assert STATS["emitting"] > 500, str(STATS)
+    assert STATS["faults"] > 100, str(STATS)
+    # Zones blocking an emission: in a fixed run as well. Derandomised Hypothesis still
+    # draws some values from the constants of the modules loaded so far, so the generated
+    # runs change with what the test session imported before this test (between 0 and
+    # 1460 zone-blocked steps were seen for the same code).
+    generated = STATS["zone_blocked"]
+    _zone_drawn_on_the_spot_while_emitting()
+    assert STATS["zone_blocked"] > generated, str(STATS)

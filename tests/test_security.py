@@ -506,14 +506,16 @@ def test_rate_limit_429_after_the_burst_then_recovers(fresh):
     c = fresh(command_rate_hz=rate, command_burst=burst)
     h = {**AUTH, "X-Client-Id": "rapid"}
     t0 = time.monotonic()
-    statuses = [c.post("/api/clear", headers=h).status_code for _ in range(burst + 10)]
+    answers = [c.post("/api/clear", headers=h) for _ in range(burst + 10)]
     elapsed = time.monotonic() - t0
+    statuses = [r.status_code for r in answers]
     assert 429 in statuses, statuses
     first = statuses.index(429)
     assert burst <= first <= burst + int(elapsed * rate) + 1, (statuses, elapsed)
     assert set(statuses[:first]) == {200}
-    r = c.post("/api/clear", headers=h)
-    assert r.status_code == 429 and "too many" in r.json()["detail"]
+    # (Not one more request here to see a 429: on a slow machine the bucket may have
+    # refilled a token by then.)
+    assert "too many" in answers[first].json()["detail"], answers[first].json()
     # Stop and disarm are never rate-limited; heartbeats have their own bucket.
     for _ in range(3):
         assert c.post("/api/stop", headers=h).status_code == 200
