@@ -20,6 +20,8 @@ Each run first servos to the path's start (a point goal), then follows the path
   slow-downs at the ends and corners, :meth:`servo.timing.SpeedProfile.nominal_intervals`)
   lasting at least 0.1 s, the true spot's progress along the path divided by the time,
   against the nominal speed (px/s, or mm/s on the tissue); the worst interval is reported.
+  ``speed_error_fit_max_pct``: the same intervals' speed as the least-squares slope of the
+  progress over time (a sustained speed error, without the jitter of the two end points).
 """
 
 from __future__ import annotations
@@ -198,7 +200,7 @@ def run_path(bench: SimulatedBench, cal, mode: str, left_px: np.ndarray,
     d_px, s_px = _local_projection(px, left_px, s_lead, s_des)
     d_mm, s_mm = _local_projection(X, mm, s_lead, s_des)
     s_prog, nominal = (s_mm, speed_mm_s) if speed_mm_s is not None else (s_px, speed_px_s)
-    errs, spans = [], []
+    errs, fit_errs, spans = [], [], []
     for a, b in goal.profile.nominal_intervals():
         if b - a < 0.1:
             continue
@@ -208,6 +210,10 @@ def run_path(bench: SimulatedBench, cal, mode: str, left_px: np.ndarray,
             continue
         speed = (s_prog[j] - s_prog[i]) / (t[j] - t[i])
         errs.append(abs(speed - nominal) / nominal)
+        # The same interval's speed as the least-squares slope of progress over time: it
+        # tells a sustained speed error from the jitter of the two end points.
+        fit = float(np.polyfit(t[i:j + 1], s_prog[i:j + 1], 1)[0])
+        fit_errs.append(abs(fit - nominal) / nominal)
         spans.append(t[j] - t[i])
     return {
         "length_px": goal.length_px,
@@ -218,6 +224,7 @@ def run_path(bench: SimulatedBench, cal, mode: str, left_px: np.ndarray,
         "cross_track_max_mm": float(d_mm.max()),
         "speed_error_max": float(max(errs)) if errs else None,
         "speed_error_mean": float(np.average(errs, weights=spans)) if errs else None,
+        "speed_error_fit_max": float(max(fit_errs)) if fit_errs else None,
         "cruise_fraction": float(sum(spans) / goal.duration_s),
     }
 
@@ -286,6 +293,10 @@ def _summary(runs: list[dict]) -> dict:
         else 100 * agg("speed_error_max", np.max),
         "speed_error_mean_pct": None if agg("speed_error_mean", np.mean) is None
         else 100 * agg("speed_error_mean", np.mean),
+        "speed_error_fit_max_pct": None if agg("speed_error_fit_max", np.max) is None
+        else 100 * agg("speed_error_fit_max", np.max),
+        "runs": [{k: r[k] for k in ("length_px", "cross_track_mean_px", "cross_track_max_px",
+                                    "speed_error_max", "speed_error_fit_max")} for r in runs],
     }
 
 
