@@ -39,7 +39,6 @@ import contextlib
 import json
 import math
 import os
-import sqlite3
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
@@ -55,11 +54,11 @@ from .recording import (
     default_db_path,
     events,
     iter_telemetry_csv,
-    list_sessions,
     session_info,
     telemetry_arrays,
 )
-from .report import session_arg
+from .report import SessionError, session_arg
+from .report import resolve_session as report_resolve_session
 
 __all__ = ["FORMATS", "MSGDEFS", "TOPICS", "export_session", "main", "write_csv",
            "write_hdf5", "write_mcap"]
@@ -269,22 +268,12 @@ def export_session(db: Path, session_id: int, fmt: str, out: Path) -> dict[str, 
 
 
 def resolve_session(db: Path, session: int | str) -> int:
-    """A session id from an id or ``latest`` (ExportError with the reason)."""
-    if not db.is_file():
-        raise ExportError(f"no sessions database at {db}")
+    """A session id from an id or ``latest`` (ExportError with the reason; see
+    :func:`servo.report.resolve_session`)."""
     try:
-        sessions = list_sessions(db)
-    except (ValueError, sqlite3.DatabaseError) as exc:
-        raise ExportError(f"cannot read {db}: {exc}") from exc
-    if session == "latest":
-        if not sessions:
-            raise ExportError(f"no sessions in {db}")
-        return sessions[0]["id"]
-    if session not in {s["id"] for s in sessions}:
-        raise ExportError(f"no session {session} in {db} (sessions: "
-                          f"{', '.join(str(s['id']) for s in sessions[:10]) or 'none'}"
-                          f"{', ...' if len(sessions) > 10 else ''})")
-    return int(session)
+        return report_resolve_session(db, session)
+    except SessionError as exc:
+        raise ExportError(str(exc)) from exc
 
 
 def main(argv: Sequence[str] | None = None) -> int:

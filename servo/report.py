@@ -29,7 +29,8 @@ from .imagestore import session_dir
 from .plots import image_plot, pyplot, time_plot
 from .recording import default_db_path, events, list_sessions, session_info, telemetry_arrays
 
-__all__ = ["LASER_LEVELS", "desired_spots", "main", "write_report"]
+__all__ = ["LASER_LEVELS", "SessionError", "desired_spots", "main", "resolve_session",
+           "session_arg", "write_report"]
 
 #: Laser states, bottom to top of ``laser.png``.
 LASER_LEVELS: dict[str, int] = {"standby": 0, "ready": 1, "emitting": 2}
@@ -210,6 +211,29 @@ def session_arg(text: str) -> int | str:
     return value
 
 
+class SessionError(LookupError):
+    """No such session, or no readable database (the CLIs' exit code 2, with the reason)."""
+
+
+def resolve_session(db: Path, session: int | str) -> int:
+    """A session id from an id or ``'latest'`` (:class:`SessionError` with the reason)."""
+    if not db.is_file():
+        raise SessionError(f"no sessions database at {db}")
+    try:
+        sessions = list_sessions(db)
+    except (ValueError, sqlite3.DatabaseError) as exc:
+        raise SessionError(f"cannot read {db}: {exc}") from exc
+    if session == "latest":
+        if not sessions:
+            raise SessionError(f"no sessions in {db}")
+        return int(sessions[0]["id"])
+    if session not in {s["id"] for s in sessions}:
+        raise SessionError(f"no session {session} in {db} (sessions: "
+                           f"{', '.join(str(s['id']) for s in sessions[:10]) or 'none'}"
+                           f"{', ...' if len(sessions) > 10 else ''})")
+    return int(session)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m servo.report", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -226,22 +250,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"servo.report: {message}", file=sys.stderr)
         return 2
 
-    if not db.is_file():
-        return fail(f"no sessions database at {db}")
     try:
-        sessions = list_sessions(db)
-    except (ValueError, sqlite3.DatabaseError) as exc:
-        return fail(f"cannot read {db}: {exc}")
-    if args.session == "latest":
-        if not sessions:
-            return fail(f"no sessions in {db}")
-        sid = sessions[0]["id"]
-    elif args.session in {s["id"] for s in sessions}:
-        sid = args.session
-    else:
-        return fail(f"no session {args.session} in {db} (sessions: "
-                    f"{', '.join(str(s['id']) for s in sessions[:10]) or 'none'}"
-                    f"{', ...' if len(sessions) > 10 else ''})")
+        sid = resolve_session(db, args.session)
+    except SessionError as exc:
+        return fail(str(exc))
     out = args.out if args.out is not None else Path("out") / f"session-{sid}"
     summary = write_report(db, sid, out)
     print(json.dumps(summary, indent=2, allow_nan=False))

@@ -31,7 +31,8 @@ from .models import (
 )
 from .security import client_of, require_token
 
-__all__ = ["commands", "page", "reads", "sessions", "db_or_404", "session_or_404"]
+__all__ = ["commands", "page", "reads", "sessions", "db_or_404", "session_info_or_404",
+           "session_or_404"]
 
 page = APIRouter()
 reads = APIRouter(prefix="/api", dependencies=[Depends(require_token)])
@@ -245,14 +246,22 @@ def db_or_404(ctx: ApiContext) -> str:
     return path
 
 
-def session_or_404(ctx: ApiContext, session_id: int) -> str:
-    """The database holding session ``session_id`` (404 when there is none)."""
+def session_info_or_404(ctx: ApiContext, session_id: int, *,
+                        flush: bool = True) -> tuple[str, dict]:
+    """The database holding session ``session_id`` and the session's summary (404 when
+    there is none); with ``flush``, read after the recorder wrote what it had queued."""
     path = db_or_404(ctx)
+    if flush:
+        flush_recorder(ctx)
     try:
-        recording.session_info(path, session_id)
+        return path, recording.session_info(path, session_id)
     except KeyError as exc:
         raise HTTPException(404, f"no session {session_id}") from exc
-    return path
+
+
+def session_or_404(ctx: ApiContext, session_id: int, *, flush: bool = True) -> str:
+    """The database holding session ``session_id`` (see :func:`session_info_or_404`)."""
+    return session_info_or_404(ctx, session_id, flush=flush)[0]
 
 
 def flush_recorder(ctx: ApiContext) -> None:
@@ -278,9 +287,7 @@ def get_sessions(ctx: Context) -> dict:
               summary="A session: configuration, calibration, events, audit log")
 def get_session(session_id: SessionId, ctx: Context,
                 audit_limit: Annotated[int, Query(ge=1, le=100_000)] = 1000) -> dict:
-    path = session_or_404(ctx, session_id)
-    flush_recorder(ctx)
-    info = recording.session_info(path, session_id)
+    path, info = session_info_or_404(ctx, session_id)
     info["events"] = recording.events(path, session_id)
     info["audit"] = recording.audit_log(path, session_id, limit=audit_limit)
     return info

@@ -18,7 +18,7 @@ from servo import export, imagestore, recording
 
 from .dependencies import ApiContext, Context
 from .models import SessionId
-from .routes import flush_recorder, session_or_404
+from .routes import session_or_404
 from .security import require_token
 
 __all__ = ["router"]
@@ -37,7 +37,6 @@ def _camera_or_404(ctx: ApiContext, camera: str) -> str:
             response_class=StreamingResponse)
 def get_session_csv(session_id: SessionId, ctx: Context) -> StreamingResponse:
     path = session_or_404(ctx, session_id)
-    flush_recorder(ctx)
     return StreamingResponse(
         recording.iter_telemetry_csv(path, session_id), media_type="text/csv",
         headers={"Content-Disposition":
@@ -49,7 +48,6 @@ def get_session_csv(session_id: SessionId, ctx: Context) -> StreamingResponse:
             response_class=FileResponse)
 def get_session_mcap(session_id: SessionId, ctx: Context) -> FileResponse:
     path = session_or_404(ctx, session_id)
-    flush_recorder(ctx)
     tmp = tempfile.mkdtemp(prefix="laser-export-")
     out = FsPath(tmp) / f"session-{session_id}.mcap"
     try:
@@ -70,7 +68,6 @@ def get_session_mcap(session_id: SessionId, ctx: Context) -> FileResponse:
 def get_session_replay(session_id: SessionId, ctx: Context,
                        hz: Annotated[float, Query(ge=0.1, le=1000)] = 50.0) -> dict:
     path = session_or_404(ctx, session_id)
-    flush_recorder(ctx)
     tel = recording.telemetry_arrays(path, session_id)
     t = tel["t_s"]
     step = 1
@@ -104,7 +101,8 @@ def get_session_replay(session_id: SessionId, ctx: Context,
             response_class=Response)
 def get_session_frame(session_id: SessionId, camera: str, index: Annotated[int, Path(ge=0)],
                       ctx: Context) -> Response:
-    path = session_or_404(ctx, session_id)
+    # No flush: the replay page asks for one frame per image it shows, without waiting.
+    path = session_or_404(ctx, session_id, flush=False)
     rows = imagestore.frame_rows(path, session_id, camera)
     if index >= len(rows):
         raise HTTPException(404, f"no frame {index} of camera {camera!r} in session "
