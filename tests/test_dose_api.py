@@ -15,6 +15,8 @@ from app.api import create_app
 from app.runtime import Console, ConsoleOptions
 from servo.report import write_report
 
+from ._waits import wait_for
+
 TOKEN = "dose-test-token"
 H = {"Authorization": f"Bearer {TOKEN}", "X-Client-Id": "surgeon"}
 
@@ -32,15 +34,6 @@ def console(tmp_path_factory):
 def client(console):
     with TestClient(create_app(console, token=TOKEN, allowed_hosts=["testserver"])) as c:
         yield c
-
-
-def _wait(pred, timeout_s, what):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout_s:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"{what}: not in {timeout_s} s")
 
 
 def test_settings_and_their_errors(client):
@@ -86,7 +79,7 @@ def test_emission_is_counted_limited_and_drawn(client, console):
     assert client.delete("/api/dose", headers=H).json()["energy_j"] == 0.0
     r = client.post("/api/target", json={"camera": "left", "u": 300, "v": 250}, headers=H)
     assert r.status_code == 200, r.text
-    _wait(lambda: console.loop.state == "converged", 10.0, "converged")
+    wait_for(lambda: console.loop.state == "converged", 10.0, "converged")
     client.post("/api/heartbeat", json={"fire": False}, headers=H)
     assert client.post("/api/laser/arm", headers=H).status_code == 200
     _fire(client, console, 0.3)

@@ -17,6 +17,8 @@ from app.runtime import Console, ConsoleOptions
 from servo.assemble import sim_bench
 from servo.detect import Spot
 
+from ._waits import wait_for
+
 TOKEN = "fault-token-123"
 H = {"Authorization": f"Bearer {TOKEN}", "X-Client-Id": "surgeon"}
 PERIOD_S = 0.002
@@ -88,21 +90,11 @@ def _fresh(console):
     console.submit(restore)
 
 
-def _wait(pred, timeout_s=15.0, what="condition"):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout_s:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.01)
-    raise AssertionError(f"{what} not met in {timeout_s} s; state {pred.__name__}")
-
-
 def _emitting_on_target(console: Console, uv=(330.0, 250.0)) -> None:
     """Target converged, laser armed and emitting (the presence must be running)."""
     console.set_target("left", *uv)
     console.arm()
-    _wait(lambda: console.loop.laser == "emitting", what="emitting")
+    wait_for(lambda: console.loop.laser == "emitting", what="emitting")
     assert console.bench.treatment.emitting
 
 
@@ -141,7 +133,7 @@ def test_heartbeat_loss_drops_to_standby_at_the_first_step_past_300_ms(console):
     with Presence(console) as p:
         _emitting_on_target(console)
         t_last = p.stop()
-    _wait(lambda: console.loop.laser == "standby", 2.0, "standby")
+    wait_for(lambda: console.loop.laser == "standby", 2.0, "standby")
     time.sleep(0.05)
     recs = [t for t in console.history() if t.clock_s >= t_last - 0.5]
     emitting = [t for t in recs if t.laser == "emitting"]
@@ -162,7 +154,7 @@ def test_occluded_spot_one_frame_holds_two_frames_latch(console):
     with Presence(console):
         _emitting_on_target(console)
         i0 = _inject(console, lambda: console.bench.occluded.add("right"))
-        _wait(lambda: console.loop.faults, 2.0, "fault")
+        wait_for(lambda: console.loop.faults, 2.0, "fault")
         recs = _records_from(console, i0 - 5)
     by_it = {t.iteration: t for t in recs}
     assert by_it[i0 - 1].laser == "emitting"
@@ -181,7 +173,7 @@ def test_frozen_camera_is_a_stale_frame_fault(console, client):
     with Presence(console):
         _emitting_on_target(console)
         i0 = _inject(console, lambda: console.bench.frozen.add("right"))
-        _wait(lambda: console.loop.faults, 2.0, "fault")
+        wait_for(lambda: console.loop.faults, 2.0, "fault")
         recs = _records_from(console, i0 - 2)
     i_fault = next(t.iteration for t in recs if t.faults)
     # The frame grabbed at step i0 - 1 is the last fresh one; its age grows by one period per
@@ -209,7 +201,7 @@ def test_saturated_mirror_is_a_fault_and_the_clamp_holds(console):
             console.bench.driver.angle_limit_rad = lim["rad"]
         i0 = _inject(console, tighten)
         limit = lim["rad"]
-        _wait(lambda: console.loop.faults, 5.0, "fault")
+        wait_for(lambda: console.loop.faults, 5.0, "fault")
         recs = _records_from(console, i0)
     i_fault = next(t.iteration for t in recs if t.faults)
     _assert_safe_from(recs, i_fault, "mirror_limit")
@@ -226,7 +218,7 @@ def test_non_finite_spot_trips_in_the_same_step(console):
         real = console.loop._detect
         i0 = _inject(console, lambda: setattr(
             console.loop, "_detect", lambda c, img: nan_spot if c == "left" else real(c, img)))
-        _wait(lambda: console.loop.faults, 2.0, "fault")
+        wait_for(lambda: console.loop.faults, 2.0, "fault")
         recs = _records_from(console, i0 - 2)
     _assert_safe_from(recs, i0, "non_finite")
     assert {t.iteration: t for t in recs}[i0 - 1].laser == "emitting"
@@ -252,13 +244,13 @@ def test_bad_values_are_refused_and_emission_goes_on(console, client, url, body)
                                                                "application/json"})
         assert 400 <= r.status_code < 500 and r.json()["detail"], r.text
         assert console.loop.goal is goal and not console.loop.faults
-        _wait(lambda: console.loop.laser == "emitting", 2.0, "still emitting")
+        wait_for(lambda: console.loop.laser == "emitting", 2.0, "still emitting")
 
 
 def test_client_killed_mid_path_stops_everything_within_a_period(console, client):
     console.set_target("left", 260.0, 230.0)
     try:
-        _wait(lambda: console.loop.state == "converged", 10.0, "converged")
+        wait_for(lambda: console.loop.state == "converged", 10.0, "converged")
     except AssertionError as exc:
         raise AssertionError(console.state()) from exc
     with client.websocket_connect(f"/ws?token={TOKEN}&client=surgeon") as ws:
@@ -292,7 +284,7 @@ def test_client_killed_mid_path_stops_everything_within_a_period(console, client
         send({"type": "heartbeat", "fire": True})
         t_kill = time.monotonic()
     # The socket is closed without a goodbye: no more heartbeats, the lease goes with it.
-    _wait(lambda: console.loop.laser == "standby", 2.0, "standby")
+    wait_for(lambda: console.loop.laser == "standby", 2.0, "standby")
     # The step that dropped the laser: the first STANDBY after the emission seen above (a
     # window before t_kill alone can reach back to the STANDBY steps before the arm).
     hist = console.history()
@@ -302,7 +294,7 @@ def test_client_killed_mid_path_stops_everything_within_a_period(console, client
     # Well before the 300 ms heartbeat timeout: the disconnect itself ended presence.
     assert first.clock_s - t_kill < 0.15
     assert first.event == "heartbeat_lost"
-    _wait(lambda: console.loop.state == "idle" and console.loop.pending_goals == 0, 1.0,
+    wait_for(lambda: console.loop.state == "idle" and console.loop.pending_goals == 0, 1.0,
           "motion stopped")
     _mirror_still(console)
 
@@ -314,7 +306,7 @@ def test_a_failing_camera_is_an_internal_error_fault(console):
     with Presence(console):
         _emitting_on_target(console)
         i0 = _inject(console, lambda: setattr(console.loop, "_detect", broken))
-        _wait(lambda: console.loop.faults, 2.0, "fault")
+        wait_for(lambda: console.loop.faults, 2.0, "fault")
         recs = _records_from(console, i0 - 2)
     _assert_safe_from(recs, i0, "internal_error")
     assert "camera link down" in console.loop.faults[0].message

@@ -18,6 +18,7 @@ from app.api import create_app
 from app.runtime import Console, ConsoleOptions
 
 from ._net import UvicornThread, free_port
+from ._waits import wait_for
 
 TOKEN = "role-token-42"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -36,13 +37,6 @@ def server(console):
     port = free_port()
     with UvicornThread(create_app(console, token=TOKEN, allowed_hosts=["127.0.0.1"]), port):
         yield f"127.0.0.1:{port}"
-
-
-def _wait(pred, timeout_s: float, what: str) -> None:
-    t0 = time.monotonic()
-    while not pred():
-        assert time.monotonic() - t0 < timeout_s, f"timed out waiting for {what}"
-        time.sleep(0.01)
 
 
 def _call(ws, msg: dict) -> dict:
@@ -78,13 +72,13 @@ def test_closing_the_presence_socket_releases_lease_and_presence(server, console
         assert _call(ws, {"type": "heartbeat", "fire": True})["ok"]
         state = _call(ws, {"type": "state"})["result"]
         assert state["control"]["holder"] == "surgeon-b"
-        _wait(lambda: console.loop.interlock.conditions.presence, 2.0, "presence")
+        wait_for(lambda: console.loop.interlock.conditions.presence, 2.0, "presence")
         for _ in range(3):  # keep presence up while we look
             assert _call(ws, {"type": "heartbeat", "fire": True})["ok"]
         t_close = time.monotonic()
     # Closed: presence ends at once (well before the 300 ms heartbeat timeout) and another
     # client may take control.
-    _wait(lambda: not console.loop.interlock.conditions.presence, 0.25, "presence ended")
+    wait_for(lambda: not console.loop.interlock.conditions.presence, 0.25, "presence ended")
     assert time.monotonic() - t_close < 0.25
     r = httpx.post(base + "/api/heartbeat", json={"fire": False},
                    headers={**AUTH, "X-Client-Id": "someone-else"})
@@ -110,7 +104,7 @@ def test_heartbeat_gaps_are_measured_at_the_server(server, console):
     url = f"ws://{server}/ws?token={TOKEN}&client=worker-gaps&role=presence"
     # An earlier test's client may still hold the control lease (a heartbeating holder's
     # lapses 0.3 s after its last heartbeat; a command lease 2 s after its command).
-    _wait(lambda: httpx.get(f"http://{server}/api/state", headers=AUTH, timeout=10)
+    wait_for(lambda: httpx.get(f"http://{server}/api/state", headers=AUTH, timeout=10)
           .json()["control"]["holder"] is None, 10.0, "the control lease to be free")
     time.sleep(2.1)  # a lapsed heartbeating holder's lease is kept from others' heartbeats 2 s
     offsets = [0.1 * k for k in range(11)] + [1.4 + 0.1 * k for k in range(5)]
@@ -122,7 +116,7 @@ def test_heartbeat_gaps_are_measured_at_the_server(server, console):
         replies = [json.loads(ws.recv(timeout=10)) for _ in offsets]
         bad = [m for m in replies if m["type"] == "reply" and not m["ok"]]
         assert not bad, bad[:2]
-        _wait(lambda: console.heartbeats.summary(since_s=t0 - 0.05)["n"] == 15, 10.0,
+        wait_for(lambda: console.heartbeats.summary(since_s=t0 - 0.05)["n"] == 15, 10.0,
               "15 gaps recorded")
         got = httpx.get(f"http://{server}/api/presence", params={"since": t0 - 0.05},
                         headers=AUTH, timeout=10).json()
