@@ -768,25 +768,22 @@ class Console:
         mode = self.loop.config.mode
         paths, spd = self.plan_path(camera, points, speed_px_s)
         with self._planning():
+            # Tissue coordinates once, for both the mm/s goal and the answer's length_mm.
+            mm = self.planner.tissue_mm(paths, lead=camera, mode=mode)
             goals = self.planner.path_goals(camera, paths, spd, mode=mode,
-                                            speed_mm_s=speed_mm_s)
+                                            speed_mm_s=speed_mm_s, tissue_mm=mm)
         path = goals[-1].inner if isinstance(goals[-1], LeadGoal) else goals[-1]
         # The duration of the speed profile: slower than length / speed at corners and ends.
         out = {"camera": camera, "speed_px_s": path.speed_px_s, "speed_mm_s": speed_mm_s,
                "length_px": path.length_px,
-               "length_mm": self._length_mm(camera, paths, mode),
+               "length_mm": None if mm is None else round(float(np.sum(np.linalg.norm(
+                   np.diff(mm, axis=0), axis=1))), 4),
                "duration_s": path.duration_s, "preview": preview,
                "paths": {c: p.round(3).tolist() for c, p in paths.items()}}
         if preview:
             return out
         self.submit(lambda: self._install(mode, goals))
         return out
-
-    def _length_mm(self, camera: str, paths: dict, mode: str) -> float | None:
-        """A planned path's length on the tissue (None without metric stereo)."""
-        mm = self.planner.tissue_mm(paths, lead=camera, mode=mode)
-        return None if mm is None else round(float(np.sum(np.linalg.norm(
-            np.diff(mm, axis=0), axis=1))), 4)
 
     def start_servo(self) -> dict:
         return self.submit(lambda: (self.loop.start(), {"servo": self.loop.state})[1])

@@ -354,14 +354,19 @@ class TargetPlanner:
         return paths, float(speed_px_s)
 
     def path_goals(self, camera: str, paths: Mapping[str, np.ndarray], speed_px_s: float, *,
-                   mode: Mode, speed_mm_s: float | None = None) -> list[Goal]:
+                   mode: Mode, speed_mm_s: float | None = None,
+                   tissue_mm: np.ndarray | None = None) -> list[Goal]:
         """The goals of a planned path: move to its start, then follow it with the speed
         profile of :attr:`path_limits` (slowing down at corners, never cutting them).
         With ``speed_mm_s`` and metric stereo, each segment runs at that speed on the tissue
-        (:meth:`servo.goals.PathGoal.on_tissue`). Invalid when the speed is above what the
-        mirror can follow."""
+        (:meth:`servo.goals.PathGoal.on_tissue`; ``tissue_mm``: the vertices' tissue
+        coordinates when the caller has them from :meth:`tissue_mm` already). Invalid when
+        the speed is above what the mirror can follow."""
         start = {c: p[0] for c, p in paths.items()}
-        mm = None if speed_mm_s is None else self.tissue_mm(paths, lead=camera, mode=mode)
+        mm = None
+        if speed_mm_s is not None:
+            mm = tissue_mm if tissue_mm is not None else self.tissue_mm(paths, lead=camera,
+                                                                        mode=mode)
         try:
             if mm is not None:
                 path_goal = PathGoal.on_tissue(dict(paths), mm, speed_mm_s, lead=camera,
