@@ -36,6 +36,7 @@ from servo.geometry import transform_points
 from servo.recording import default_db_path
 
 from .api import DEFAULT_HOSTS, create_app
+from .loop_process import LoopProcessError, LoopProcessSpec, RemoteConsole
 from .runtime import CommandError, Console, ConsoleOptions
 
 log = logging.getLogger("laser-console")
@@ -67,6 +68,17 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                     help="viser 3D view port (default 8080; 0 = any free port)")
     ap.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
     ap.add_argument("--mode", choices=["mono", "stereo"], default="stereo")
+    ap.add_argument("--period-ms", type=float, default=2.0,
+                    help="servo loop period (ms, default 2; 1 is supported)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="run the servo loop in the web server's process (debugging: the "
+                         "web side can then delay loop steps)")
+    ap.add_argument("--loop-priority", type=int, default=10, metavar="N",
+                    help="SCHED_FIFO priority of the loop process where permitted (1-99, "
+                         "default 10; 0 = normal priority)")
+    ap.add_argument("--loop-watchdog-ms", type=float, default=None,
+                    help="declare the loop process hung after this long without a step "
+                         "(default 100 ms, the loop's overrun budget)")
     ap.add_argument("--specular", action="store_true",
                     help="render specular highlights on the simulated tissue (--bench sim)")
     ap.add_argument("--token", default=os.environ.get("LASER_CONSOLE_TOKEN"),
@@ -116,6 +128,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     if args.max_fluence_j_cm2 is not None and not (
             math.isfinite(args.max_fluence_j_cm2) and args.max_fluence_j_cm2 > 0):
         ap.error("--max-fluence-j-cm2 must be a positive fluence (J/cm^2)")
+    if not (math.isfinite(args.period_ms) and 0.5 <= args.period_ms <= 50):
+        ap.error("--period-ms must be in [0.5, 50] ms")
+    if not 0 <= args.loop_priority <= 99:
+        ap.error("--loop-priority must be in 0-99")
+    if args.loop_watchdog_ms is not None and not (
+            math.isfinite(args.loop_watchdog_ms) and args.loop_watchdog_ms >= 2 * args.period_ms):
+        ap.error("--loop-watchdog-ms must be at least two periods")
     if args.specular and args.bench != "sim":
         ap.error("--specular is for --bench sim (a bench file sets [sim] specular)")
     return args
@@ -140,13 +159,15 @@ class ViewPublisher:
 
     def _run(self) -> None:
         while not self._stop.wait(1.0 / VIEW_HZ):
-            tel = self.console.last_telemetry()
-            if tel is None:
-                continue
             try:
+                tel = self.console.last_telemetry()
+                if tel is None:
+                    continue
                 self.view.update(mirror_rad=np.array(tel.mirror_rad),
-                                 frames=self.console.latest_frames(), spots=tel.spots,
+                                 frames=self.console.latest_frames, spots=tel.spots,
                                  laser=tel.laser)
+            except CommandError:  # the loop process is gone: the page says so
+                continue
             except Exception:  # the view is a convenience: never take the console down
                 log.exception("3D view update failed")
 
@@ -154,7 +175,7 @@ class ViewPublisher:
 def target_from_3d(console: Console, X_mm: np.ndarray) -> None:
     """A click on the tissue in the 3D view: project the point into the lead (left) image
     through the auxiliary mirror (eq. 15) and set it as the desired spot."""
-    rig = console.opened.rig
+    rig = console.rig
     uv = rig.cameras["left"].project(transform_points(rig.aux.w_D, np.asarray(X_mm)))[0]
     try:
         console.set_target("left", float(uv[0]), float(uv[1]))
@@ -194,22 +215,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.warning("binding %s: the console is reachable from the network; protect the "
                     "token", args.host)
     db = None if args.no_record else str(args.db or default_db_path())
-    console = Console(ConsoleOptions(
-        mode=args.mode, db_path=db, images=not args.no_images, image_fps=args.image_fps,
-        image_every_n=args.image_every,
+    options = ConsoleOptions(
+        mode=args.mode, period_s=args.period_ms * 1e-3, db_path=db, images=not args.no_images,
+        image_fps=args.image_fps, image_every_n=args.image_every,
         image_codec=args.image_codec, max_sessions_gb=args.max_sessions_gb or None,
         power_w=args.power_w, spot_diameter_mm=args.spot_diameter_mm,
-        max_fluence_j_cm2=args.max_fluence_j_cm2),
-        bench=_open(args))
+        max_fluence_j_cm2=args.max_fluence_j_cm2)
+    if args.in_process:
+        console = Console(options, bench=_open(args))
+    else:
+        console = RemoteConsole(
+            LoopProcessSpec(options, bench=args.bench, specular=args.specular,
+                            fifo_priority=args.loop_priority),
+            watchdog_s=None if args.loop_watchdog_ms is None else args.loop_watchdog_ms * 1e-3)
+        try:
+            console.start()  # the bench is opened in the loop process
+        except LoopProcessError as exc:
+            print(f"laser-console: {exc}", file=sys.stderr)
+            return 2
     view = publisher = None
     viser_url = None
-    if not args.no_viser and console.opened.rig is None:
+    if not args.no_viser and console.rig is None:
         log.warning("no 3D view: the bench file describes hardware, whose geometry the "
                     "console does not know")
     elif not args.no_viser:
         from .view3d import BenchView
 
-        view = BenchView(console.opened.rig, host=args.host, port=args.viser_port,
+        view = BenchView(console.rig, host=args.host, port=args.viser_port,
                          on_target=lambda X: target_from_3d(console, X))
         shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
         viser_url = f"http://{shown}:{view.port}"
@@ -223,7 +255,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             ws_ping_interval=20, timeout_graceful_shutdown=2.0,
                             ws_max_size=512 * 1024, limit_concurrency=64)
     server = uvicorn.Server(config)
-    console.start()
+    console.start()  # the in-process console starts here (a RemoteConsole already runs)
     if view is not None:
         publisher = ViewPublisher(console, view)
         publisher.start()
@@ -232,7 +264,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if viser_url:
         print(f"3D bench view: {viser_url}", flush=True)
     if db:
-        print(f"Recording session {console.recorder.session_id} to {db}", flush=True)
+        print(f"Recording session {console.session_id} to {db}", flush=True)
     # uvicorn handles SIGINT/SIGTERM, shuts down, then re-raises the signal to the handler
     # that was installed before it: make that SIGTERM handler an exception, so the clean-up
     # below runs (the default one would kill the process with the mirror not held).

@@ -68,6 +68,9 @@ class CommandError(Exception):
         self.status = status
         self.message = message
 
+    def __reduce__(self):  # crosses the pipe from the loop process (app.loop_process)
+        return (type(self), (self.status, self.message))
+
 
 @dataclass(frozen=True)
 class ConsoleOptions:
@@ -187,6 +190,9 @@ class Console:
         self._snap: dict | None = None
         self._warnings: deque[tuple[float, str]] = deque(maxlen=16)
         self.heartbeats = HeartbeatMonitor()  # gaps between heartbeats reaching the server
+        # Called by the loop thread after every step (app.loop_process: the liveness word
+        # and the laser watchdog the web process reads).
+        self.step_hook: Callable[[], None] | None = None
 
     def _path_limits(self) -> MirrorLimits:
         """The spot's speed and acceleration limits on paths, in the left (lead) image, from
@@ -293,6 +299,11 @@ class Console:
         self.stop()
 
     @property
+    def rig(self):
+        """The bench's geometry (:class:`servo.sim.rig.Rig`; None for hardware benches)."""
+        return self.opened.rig
+
+    @property
     def running(self) -> bool:
         return bool(self._threads) and not self._stop.is_set()
 
@@ -382,6 +393,8 @@ class Console:
                     (fut.set_result if ok else fut.set_exception)(value)
             now = time.perf_counter()
             self._loop_rate.tick(now)
+            if self.step_hook is not None:
+                self.step_hook()
             next_t += period
             delay = next_t - now
             if delay > 0:
@@ -464,6 +477,33 @@ class Console:
     def last_telemetry(self) -> Telemetry | None:
         with self._lock:
             return self._last
+
+    def live_status(self) -> dict:
+        """What the page's telemetry message adds to the last record (JSON-ready): rates,
+        warnings, goals, law, faults, fire conditions, zones, cameras, calibration, dose."""
+        loop = self.loop
+        return {"loop_hz": round(self.loop_hz, 1), "fps": round(self.fps, 1),
+                "warnings": self.warnings(), "pending_goals": loop.pending_goals,
+                "law": loop.config.law, "gain": loop.config.gain,
+                "fault_list": [f.to_json() for f in loop.faults],
+                "fire_conditions": loop.interlock.conditions.to_json(),
+                "zones": loop.zones.to_json(), "cameras": self.camera_health(),
+                "calibration_health": self.calibration_health(),
+                "dose": self.dose_summary()}
+
+    def heartbeat_summary(self, since_s: float | None = None) -> dict:
+        """Gaps between the heartbeats that reached the console (``GET /api/presence``)."""
+        return self.heartbeats.summary(since_s=since_s)
+
+    @property
+    def session_id(self) -> int | None:
+        """The recorded session's id (None when not recording)."""
+        return None if self.recorder is None else self.recorder.session_id
+
+    def flush_recording(self, timeout_s: float = 2.0) -> None:
+        """Let the recorder write what it queued (before a session is read)."""
+        if self.recorder is not None:
+            self.recorder.flush(timeout_s=timeout_s)
 
     def _warn(self, text: str) -> None:
         with self._lock:

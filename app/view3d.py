@@ -398,7 +398,7 @@ class BenchView:
         self,
         *,
         mirror_rad: np.ndarray,
-        frames: dict[str, np.ndarray] | None = None,
+        frames: dict[str, np.ndarray] | Callable[[], dict[str, np.ndarray]] | None = None,
         laser: str = "standby",
         spots: dict | None = None,
     ) -> None:
@@ -407,8 +407,8 @@ class BenchView:
         Parameters
         ----------
         mirror_rad : (2,) steering-mirror angles (tip, tilt) in rad.
-        frames : BGR uint8 images per camera name; thumbnails are re-sent at most
-            ``max_frame_hz``.
+        frames : BGR uint8 images per camera name, or a function returning them (called
+            only when thumbnails are due); thumbnails are re-sent at most ``max_frame_hz``.
         laser : "standby", "ready" or "emitting" (other strings are shown as text with the
             standby beam style).
         spots : detected spot per camera (``(u, v)`` pixels, a ``SpotView``, a mapping with
@@ -430,6 +430,8 @@ class BenchView:
                 self._update_spot_text(spots)
                 self._refresh_status(now)
                 if frames and self._frames_due(now, spots or {}):
+                    if callable(frames):  # fetched only when thumbnails are due
+                        frames = frames()
                     self._last_frame_s = now
                     self._frame_spots = {c: _spot_uv((spots or {}).get(c)) for c in frames}
                     self._update_frames(frames, spots or {})

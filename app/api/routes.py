@@ -84,7 +84,7 @@ def get_info(ctx: Context) -> dict:
         "calibration": {c: {"residual_rms_px": cc.residual_rms_px,
                             "n_inliers": cc.n_inliers} for c, cc in cal.cameras.items()},
         "F_left_right": None if cal.F_left_right is None else cal.F_left_right.tolist(),
-        "period_s": console.loop.config.period_s,
+        "period_s": console.options.period_s,
         "safety": console.safety_json(),
     }
 
@@ -115,7 +115,7 @@ def get_presence(ctx: Context,
                      "only heartbeats after it; default the last 10 s")] = None) -> dict:
     """Gaps (ms) between consecutive heartbeats of the controlling client, measured where
     they arrive: ``{n, last_gap_ms, p50_gap_ms, p99_gap_ms, max_gap_ms, age_ms}``."""
-    return ctx.console.heartbeats.summary(since_s=since)
+    return ctx.console.heartbeat_summary(since)
 
 
 @reads.get("/dose", summary="Dose on the tissue: totals and the fluence grid")
@@ -266,20 +266,18 @@ def session_or_404(ctx: ApiContext, session_id: int, *, flush: bool = True) -> s
 
 def flush_recorder(ctx: ApiContext) -> None:
     """Let the recorder write what it queued before a session is read."""
-    if ctx.console.recorder is not None:
-        ctx.console.recorder.flush(timeout_s=2.0)
+    ctx.console.flush_recording(timeout_s=2.0)
 
 
 @sessions.get("/sessions", summary="Recorded sessions, newest first")
 def get_sessions(ctx: Context) -> dict:
     path = db_or_404(ctx)
     flush_recorder(ctx)
-    rec = ctx.console.recorder
     listed = recording.list_sessions(path)
     frames = imagestore.frame_counts(path)
     for s in listed:
         s["n_frames"] = frames.get(s["id"], 0)
-    return {"db": path, "current": None if rec is None else rec.session_id,
+    return {"db": path, "current": ctx.console.session_id,
             "sessions": listed}
 
 

@@ -16,6 +16,7 @@ from starlette.background import BackgroundTask
 
 from servo import export, imagestore, recording
 
+from ..runtime import CommandError
 from .dependencies import ApiContext, Context
 from .models import SessionId
 from .routes import session_or_404
@@ -132,7 +133,10 @@ def get_stream(camera: str, ctx: Context) -> StreamingResponse:
     def frames() -> Iterator[bytes]:
         seq = 0
         while console.running:
-            seq, data = console.wait_jpeg(cam, seq)
+            try:
+                seq, data = console.wait_jpeg(cam, seq)
+            except CommandError:  # shutting down, or the loop process is gone
+                return
             if data is None:
                 continue
             yield (b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "

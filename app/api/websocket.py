@@ -43,15 +43,7 @@ def _telemetry_message(ctx: ApiContext, client: str) -> dict | None:
     if tel is None:
         return None
     msg = tel.to_json()
-    msg.update(type="telemetry", loop_hz=round(console.loop_hz, 1),
-               fps=round(console.fps, 1), warnings=console.warnings(),
-               pending_goals=console.loop.pending_goals,
-               law=console.loop.config.law, gain=console.loop.config.gain,
-               fault_list=[f.to_json() for f in console.loop.faults],
-               fire_conditions=console.loop.interlock.conditions.to_json(),
-               zones=console.loop.zones.to_json(), cameras=console.camera_health(),
-               calibration_health=console.calibration_health(),
-               dose=console.dose_summary(),
+    msg.update(type="telemetry", **console.live_status(),
                control=ctx.executor.lease.to_json(), client=client)
     return msg
 
