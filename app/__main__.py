@@ -70,15 +70,15 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--mode", choices=["mono", "stereo"], default="stereo")
     ap.add_argument("--period-ms", type=float, default=2.0,
                     help="servo loop period (ms, default 2; 1 is supported)")
-    ap.add_argument("--in-process", action="store_true",
-                    help="run the servo loop in the web server's process (debugging: the "
-                         "web side can then delay loop steps)")
+    ap.add_argument("--loop-process", action="store_true",
+                    help="run the servo loop in a process of its own at a raised priority "
+                         "(issue 11; see README, 'The servo loop process')")
     ap.add_argument("--loop-priority", type=int, default=10, metavar="N",
-                    help="SCHED_FIFO priority of the loop process where permitted (1-99, "
-                         "default 10; 0 = normal priority)")
+                    help="with --loop-process: its SCHED_FIFO priority where permitted "
+                         "(1-99, default 10; 0 = normal priority)")
     ap.add_argument("--loop-watchdog-ms", type=float, default=None,
-                    help="declare the loop process hung after this long without a step "
-                         "(default 100 ms, the loop's overrun budget)")
+                    help="with --loop-process: declare it hung after this long without a step "
+                         "(default 1000 ms; a late step latches loop_overrun from 100 ms)")
     ap.add_argument("--specular", action="store_true",
                     help="render specular highlights on the simulated tissue (--bench sim)")
     ap.add_argument("--token", default=os.environ.get("LASER_CONSOLE_TOKEN"),
@@ -221,7 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         image_codec=args.image_codec, max_sessions_gb=args.max_sessions_gb or None,
         power_w=args.power_w, spot_diameter_mm=args.spot_diameter_mm,
         max_fluence_j_cm2=args.max_fluence_j_cm2)
-    if args.in_process:
+    if not args.loop_process:
         console = Console(options, bench=_open(args))
     else:
         console = RemoteConsole(

@@ -1,12 +1,18 @@
 """The servo loop in its own process, so that nothing the web side does can delay a step.
 
-``python -m app`` runs the :class:`~app.runtime.Console` (bench I/O, detection, fault
+``python -m app --loop-process`` runs the :class:`~app.runtime.Console` (bench I/O, detection, fault
 checks, control, mirror driver, laser gate, session recording, JPEG encoding of the panes)
 in a child process, and the web server (uvicorn, the API, the WebSocket, the viser 3D view)
 in the parent. The web side talks to the child through a :class:`RemoteConsole`, which has
 the surface of the Console the API uses; every call is a message on a pipe, answered once
 the child's Console answered it, so a command is still answered after the step that applied
 it was published.
+
+Not the default yet (issue 11 is open): with the loop process at ``SCHED_FIFO`` the loop
+keeps its period far better (see README, "The servo loop process"), but the web process,
+at normal priority, then shares one core with the browser, and in the browser tests the
+page's heartbeats reached the loop 430-760 ms apart (presence lapses) where the in-process
+console saw up to ~330 ms.
 
 Why a process: in one interpreter the loop shares the GIL with the web server's threads.
 When the machine is loaded (a browser rendering the 3D view in software, another job), the
@@ -30,10 +36,11 @@ Liveness and the laser watchdog
     sentinel); when the child wrote no step for ``watchdog_s`` it is hung. Either way the
     parent kills the child (a hung loop must not wake up and emit), latches the fault
     ``loop_process`` in what it shows, answers every command with 503 and reports the
-    laser off. ``watchdog_s`` defaults to the loop's overrun budget (100 ms): at
-    ``SCHED_FIFO`` on this 2-core machine, with a core kept busy and Chromium rendering the
-    page, steps were still measured up to 45 ms apart (issue 11), so a 10 ms watchdog would
-    stop healthy treatments. The simulated treatment output is a watchdog:
+    laser off. ``watchdog_s`` defaults to 1 s: a step that is merely late is the loop's own
+    business (it latches ``loop_overrun`` from 100 ms while armed, as in one process), and
+    at ``SCHED_FIFO`` on this 2-core machine, with a core kept busy and Chromium rendering
+    the page, steps were still measured up to 45 ms apart, once 103 ms (issue 11), so a
+    10 ms watchdog would stop healthy consoles. The simulated treatment output is a watchdog:
     :meth:`RemoteConsole.laser_output` is on only while the child refreshes it every
     period. Real hardware needs the same in hardware (README, "Running on a real bench": a
     retriggerable enable line).
@@ -74,6 +81,7 @@ _METHODS = frozenset({
 _PROPERTIES = frozenset({"running", "loop_hz", "fps", "session_id"})
 _BLOCKING = frozenset({"wait_jpeg"})  # may wait a second: a thread of its own, not the pool
 _FAULT = "loop_process"
+HANG_S = 1.0  # no step for this long: hung (a long step is the loop's own loop_overrun)
 _SHARED = ("step_monotonic_s", "emitting", "steps")
 PR_SET_PDEATHSIG = 1
 
@@ -244,8 +252,7 @@ class RemoteConsole:
     Parameters
     ----------
     spec : what the child builds.
-    watchdog_s : how long without a step means "hung" (default: the loop's overrun budget,
-        ``options.overrun_s``).
+    watchdog_s : how long without a step means "hung" (default :data:`HANG_S`, 1 s).
     start_timeout_s : how long the child may take to open the bench and take its first step.
     """
 
@@ -268,6 +275,7 @@ class RemoteConsole:
         self.priority = "not started"
         self.pid: int | None = None
         self.watchdog_s = watchdog_s
+        self.max_step_gap_s = 0.0  # the longest time without a step the watcher saw
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> RemoteConsole:
@@ -305,7 +313,7 @@ class RemoteConsole:
         self.priority = info["priority"]
         self.pid = info["pid"]
         if self._watchdog_s is None:
-            self.watchdog_s = self.options.overrun_s
+            self.watchdog_s = HANG_S
         self._reader = threading.Thread(target=self._read, name="loop-rpc", daemon=True)
         self._watcher = threading.Thread(target=self._watch, name="loop-watchdog", daemon=True)
         self._reader.start()
@@ -405,6 +413,7 @@ class RemoteConsole:
                                        "restart the console")
                 return
             age_s = time.monotonic() - self._shared[0]
+            self.max_step_gap_s = max(self.max_step_gap_s, age_s)
             if age_s > self.watchdog_s and not self._closing:
                 self._proc.kill()  # a hung loop must not wake up and emit
                 self._declare_dead(f"the servo loop process hung (no step for "
@@ -437,6 +446,7 @@ class RemoteConsole:
         return {"pid": self.pid, "priority": self.priority, "alive": self._dead is None,
                 "step_age_ms": round(age_s * 1e3, 2), "steps": int(self._shared[2]),
                 "watchdog_ms": round(self.watchdog_s * 1e3, 1),
+                "max_step_gap_ms": round(self.max_step_gap_s * 1e3, 1),
                 "laser_output": self.laser_output(), "problem": self._dead}
 
     def _fault_json(self) -> dict:
