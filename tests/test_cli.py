@@ -49,6 +49,15 @@ def test_bench_prints_json():
     assert b["dose"]["length_pairs"] > 10 and abs(b["dose"]["length_error_max_pct"]) < 5
 
 
+def test_loop_benchmark_prints_json():
+    r = _run(["tools.loop_benchmark", "--seconds", "2", "--loop-process"], timeout=300)
+    assert r.returncode == 0, r.stderr
+    b = loads_strict(r.stdout)
+    assert b["loop"] == "own process" and b["priority"]
+    assert b["intervals"] > 100 and b["interval_p50_ms"] > 0  # the loop stepped, timed
+    assert not b["loop_overrun_latched"]
+
+
 def test_console_bench_prints_json():
     r = _run(["tools.console_benchmark", "--seconds", "1.5"], timeout=300)
     assert r.returncode == 0, r.stderr
