@@ -247,16 +247,19 @@ class TargetPlanner:
 
     def tissue_mm(self, paths: Mapping[str, np.ndarray], *, lead: str, mode: Mode
                   ) -> np.ndarray | None:
-        """Tissue coordinates (N, 2) mm of a planned path's vertices (stereo: triangulated
-        from both images; mono: the lead image through the tissue plane), or None without
-        metric stereo."""
+        """Tissue coordinates (N, 2) mm of a planned path's vertices: the lead image's rays
+        through the calibrated tissue plane (:meth:`servo.stereo.MetricStereo.image2tissue_mm`),
+        in mono and stereo; None without metric stereo.
+
+        Not the triangulation of the two planned polylines: the other image's polyline is
+        matched every few pixels and interpolated, about 1 px off the true correspondence
+        here and there, and at a 5 mm baseline (disparity ~100 px) that made a path's
+        length 3.7-5 % short against ray tracing; through the plane it is within 0.4 %
+        (``tests/test_planning.py``). ``mode`` is kept for the call sites (both modes give
+        the same answer)."""
         stereo = self.calibration.stereo
         if stereo is None:
             return None
-        if mode == "stereo" and {"left", "right"} <= set(paths):
-            X = stereo.triangulate_mm(np.asarray(paths["left"], float),
-                                      np.asarray(paths["right"], float))
-            return stereo.tissue.to_2d(X)
         return stereo.image2tissue_mm(lead, np.asarray(paths[lead], float))
 
     def pattern_polyline(self, *, kind: str, center: Sequence[float], camera: str = "left",

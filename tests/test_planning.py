@@ -144,3 +144,27 @@ def test_stereo_path_is_matched_and_epipolar_consistent(bench, calibration, fram
         p.path_goals("left", paths, 1e5, mode="stereo")
     assert err.value.kind == "invalid" and "speed_px_s" in err.value.reason
     np.testing.assert_allclose(goals[0].inner.pixels["right"], right[0])
+
+
+@pytest.mark.parametrize("mode", ["stereo", "mono"])
+@pytest.mark.parametrize("drawn", [
+    [[260.0, 220.0], [380.0, 230.0], [390.0, 300.0], [280.0, 310.0]],  # a cornered path
+    [[250.0 + 120.0 * t, 260.0 + 40.0 * np.sin(6.0 * t)] for t in np.linspace(0, 1, 25)],
+], ids=["cornered", "wave"])
+def test_a_paths_tissue_length_matches_ray_tracing(bench, calibration, frames, mode, drawn):
+    """length_mm and mm/s speeds come from :meth:`TargetPlanner.tissue_mm`: checked against
+    the beam hits on the tissue ray-traced for every vertex (tools.path_benchmark)."""
+    from tools.path_benchmark import truth_for_path
+
+    p = _planner(bench, calibration)
+    paths, _ = p.plan_path("left", drawn, 100.0, frames, mode=mode)
+    mm = p.tissue_mm(paths, lead="left", mode=mode)
+    truth = truth_for_path(bench, paths["left"])
+    assert truth is not None
+    _, X_true, _ = truth
+
+    def length(X):
+        return float(np.sum(np.linalg.norm(np.diff(X, axis=0), axis=1)))
+
+    rel = length(mm) / length(X_true) - 1.0
+    assert abs(rel) < 0.01, f"length {length(mm):.3f} mm vs {length(X_true):.3f} mm true"
