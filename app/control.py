@@ -6,10 +6,12 @@ rate limits, client identities and the request-size limit.
   ``heartbeat_timeout_s`` after the last one) or, for a script that sends no heartbeats,
   for ``command_lease_s`` after its last command. Others may watch (every GET) and may
   always *stop* and *disarm*; anything else they send is refused with 409 naming the holder.
-- Watching pages heartbeat too. So that a hiccup of the holder's heartbeats does not hand
-  control to a watcher, a lapsed lease of a heartbeating holder stays reserved for it
-  against *heartbeats* from others for ``takeover_s``; a command (a click) takes it at once,
-  and a holder that closes its WebSocket frees it for everyone.
+- Watching pages heartbeat too. So that a hiccup of the holder's heartbeats (a page
+  starved of CPU for a few hundred ms) does not hand control to a watcher, a lapsed lease of
+  a heartbeating holder stays reserved for it against heartbeats *and commands* from others
+  for ``takeover_s`` (shown as its holder, ``paused``); a holder that closes its WebSocket
+  frees it for everyone at once. (The laser's presence is not the lease: it still lapses
+  300 ms after the last heartbeat.)
 - Each client gets a token bucket of commands per second (429 beyond it).
 - Request bodies over ``max_body_bytes`` are refused with 413 before they are read whole.
 """
@@ -41,9 +43,9 @@ class LeaseHeld(Exception):
 
     def __init__(self, holder: str, remaining_s: float, *, lapsed: bool = False) -> None:
         if lapsed:
-            text = (f"control is held by {holder!r} (its heartbeats paused; heartbeats from "
-                    f"another client take control after {remaining_s:.1f} s, a command at "
-                    "once)")
+            text = (f"control is held by {holder!r} (its heartbeats paused; another client "
+                    f"may take control in {remaining_s:.1f} s unless they resume); you may "
+                    "watch, stop or disarm")
         else:
             text = (f"control is held by {holder!r} (lease ends {remaining_s:.1f} s after "
                     "its last heartbeat or command); you may watch, stop or disarm")
@@ -68,8 +70,8 @@ class ControlLease:
         heartbeat (the laser's presence timeout).
     command_lease_s : a holder that sends no heartbeats keeps it this long after its last
         command.
-    takeover_s : after a lease lapses, heartbeats from other clients may take it only this
-        much later (commands may at once).
+    takeover_s : after a heartbeating holder's lease lapses, other clients may take it
+        only this much later.
     """
 
     def __init__(self, *, heartbeat_timeout_s: float = 0.3, command_lease_s: float = 2.0,
@@ -109,7 +111,7 @@ class ControlLease:
             lease = self._current(now)
             if lease is not None and lease.holder != client:
                 raise LeaseHeld(lease.holder, self._expiry(lease) - now)
-            if lease is None and heartbeat and self._lapsed is not None:
+            if lease is None and self._lapsed is not None:
                 holder, ended = self._lapsed
                 if holder != client and now - ended < self.takeover_s:
                     raise LeaseHeld(holder, self.takeover_s - (now - ended), lapsed=True)
@@ -131,19 +133,39 @@ class ControlLease:
                 return True
             return False
 
-    def holder(self) -> str | None:
-        with self._lock:
-            lease = self._current(self._clock())
-            return None if lease is None else lease.holder
+    def _reserved(self, now: float) -> tuple[str, float] | None:
+        """(holder, seconds left) of a lapsed lease still reserved for its holder."""
+        if self._lapsed is None:
+            return None
+        holder, ended = self._lapsed
+        left = self.takeover_s - (now - ended)
+        return (holder, left) if left > 0 else None
 
-    def to_json(self) -> dict:
+    def holder(self) -> str | None:
+        """Who holds control (also while a paused holder's lease is reserved for it)."""
         now = self._clock()
         with self._lock:
             lease = self._current(now)
-            if lease is None:
-                return {"holder": None, "expires_in_s": None}
-            return {"holder": lease.holder,
-                    "expires_in_s": round(self._expiry(lease) - now, 3)}
+            if lease is not None:
+                return lease.holder
+            reserved = self._reserved(now)
+            return None if reserved is None else reserved[0]
+
+    def to_json(self) -> dict:
+        """``{holder, expires_in_s, paused}``: ``paused`` while a heartbeating holder's
+        lease is lapsed but still reserved for it (``expires_in_s``: until others may take
+        it)."""
+        now = self._clock()
+        with self._lock:
+            lease = self._current(now)
+            if lease is not None:
+                return {"holder": lease.holder, "paused": False,
+                        "expires_in_s": round(self._expiry(lease) - now, 3)}
+            reserved = self._reserved(now)
+            if reserved is None:
+                return {"holder": None, "expires_in_s": None, "paused": False}
+            return {"holder": reserved[0], "expires_in_s": round(reserved[1], 3),
+                    "paused": True}
 
 
 class RateLimiter:

@@ -389,8 +389,17 @@ def test_one_controlling_client_stop_and_disarm_always_allowed(fresh):
     assert c.get("/api/state", headers=b).status_code == 200
     beat()
     assert c.post("/api/stop/reset", headers=b).status_code == 409  # still A's
-    # A goes silent for more than the 0.3 s heartbeat timeout: B may command.
+    # A goes silent for more than the 0.3 s heartbeat timeout: its presence lapses, but
+    # control stays reserved for it for 2 s (a starved page must not lose control to a
+    # watcher's click); then B may command.
+    t_last = time.monotonic()
     time.sleep(0.45)
+    r = c.post("/api/stop/reset", headers=b)
+    assert r.status_code == 409 and "'A'" in r.json()["detail"] \
+        and "paused" in r.json()["detail"], r.text
+    control = c.get("/api/state", headers=b).json()["control"]
+    assert control["holder"] == "A" and control["paused"], control
+    time.sleep(max(0.0, t_last + 0.3 + 2.0 + 0.1 - time.monotonic()))
     r = c.post("/api/stop/reset", headers=b)
     assert r.status_code == 200, r.text
     r = c.post("/api/target", json=target, headers=b)
@@ -418,7 +427,7 @@ def test_lease_is_released_at_once_when_the_websocket_closes(fresh):
     r = c.post("/api/clear", headers=b)
     elapsed = time.monotonic() - t_cmd
     assert elapsed < 2.0, elapsed  # inside W's command lease: only the release explains it
-    assert control == {"holder": None, "expires_in_s": None}
+    assert control == {"holder": None, "expires_in_s": None, "paused": False}
     assert r.status_code == 200, r.text
     assert c.get("/api/state", headers=b).json()["control"]["holder"] == "B"
 
@@ -562,8 +571,8 @@ def test_commands_are_audited_with_client_command_ok_status(fresh):
 
 
 def test_lease_takeover_rules_with_a_fake_clock():
-    """A heartbeating holder's hiccup does not hand control to a watcher's heartbeats for
-    takeover_s (a command takes it at once); a script's lapsed command lease is free at once;
+    """A heartbeating holder's hiccup does not hand control to a watcher's heartbeats or
+    commands for takeover_s; a script's lapsed command lease is free at once;
     a released lease is free for everyone."""
     from app.control import ControlLease, LeaseHeld
 
@@ -584,11 +593,15 @@ def test_lease_takeover_rules_with_a_fake_clock():
     now[0] = 2.9
     assert lease.claim("page-b", heartbeat=True)
     assert lease.holder() == "page-b"
-    # A command (a click) from another client takes a lapsed lease at once.
-    now[0] = 3.3
+    # Commands (a click) from another client are refused during the reservation too.
+    now[0] = 3.3  # page-b's last heartbeat at 2.9 s lapsed at 3.2 s: reserved until 5.2 s
+    with pytest.raises(LeaseHeld, match="page-b"):
+        lease.claim("page-c")
+    assert lease.holder() == "page-b" and lease.to_json()["paused"]
+    now[0] = 5.3
     assert lease.claim("page-c")
-    # A script's command lease lapsing leaves nothing reserved.
-    now[0] = 6.0
+    # A script's command lease lapsing (2 s after its command) leaves nothing reserved.
+    now[0] = 7.4
     assert lease.claim("page-d", heartbeat=True)
     # Release frees it for anyone immediately.
     assert lease.release("page-d")

@@ -11,8 +11,9 @@ embedded, software WebGL). ``--busy N`` starts N processes that keep a core busy
 normal priority. The step intervals come from the loop's own clock in the telemetry records
 (every step: consecutive iterations only), so they are what the loop did, not what a
 client saw. Reported: steps per second, interval p50 / p99 / max, steps more than 5 and
-10 ms apart, the loop's late steps and ``loop_overrun`` faults, and the loop process's
-scheduling priority.
+10 ms apart, the loop's late steps and ``loop_overrun`` faults, the loop process's
+scheduling priority and, with ``--page``, the gaps between the page's heartbeats as they
+reached the console.
 """
 
 from __future__ import annotations
@@ -110,6 +111,7 @@ def run(seconds: float = 20.0, *, busy: int = 0, loop_process: bool = False,
         time.sleep(2.0)  # streams and page running
         clock: dict[int, float] = {}
         first = httpx.get(f"{base}/api/state", headers=headers).json()
+        t_presence = time.monotonic()  # the console's clock too (CLOCK_MONOTONIC)
         t_end = time.monotonic() + seconds
         while time.monotonic() < t_end:
             recs = httpx.get(f"{base}/api/telemetry", params={"max_records": 5000},
@@ -117,6 +119,8 @@ def run(seconds: float = 20.0, *, busy: int = 0, loop_process: bool = False,
             clock.update((r["iteration"], r["clock"]) for r in recs)
             time.sleep(0.5)
         last = httpx.get(f"{base}/api/state", headers=headers).json()
+        presence = httpx.get(f"{base}/api/presence", params={"since": t_presence},
+                             headers=headers).json() if page else None
     finally:
         stop.set()
         for h in hogs:
@@ -146,6 +150,9 @@ def run(seconds: float = 20.0, *, busy: int = 0, loop_process: bool = False,
         "late_steps": last.get("late_steps", 0) - first.get("late_steps", 0),
         "loop_overrun_latched": "loop_overrun" in faults,
         "max_step_gap_ms": (last.get("loop_process") or {}).get("max_step_gap_ms"),
+        # The page's heartbeats as they reached the console (with --page).
+        "heartbeat_gaps_ms": None if presence is None else {
+            k: presence[k] for k in ("n", "p50_gap_ms", "p99_gap_ms", "max_gap_ms")},
     }
 
 
