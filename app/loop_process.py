@@ -354,10 +354,15 @@ class RemoteConsole:
     def _read(self) -> None:
         while True:
             try:
-                msg = pickle.loads(self._conn.recv_bytes())
-            except (EOFError, OSError, TypeError):
+                data = self._conn.recv_bytes()
+            except (EOFError, OSError):
                 self._fail_pending(CommandError(503, self._dead or "console is shutting down"))
                 return
+            try:
+                msg = pickle.loads(data)
+            except Exception:  # noqa: BLE001 - its caller times out (503); the others go on
+                log.exception("an answer of the loop process could not be read")
+                continue
             if msg[0] == "stopped":
                 continue
             _, call_id, ok, value = msg
