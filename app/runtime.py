@@ -30,7 +30,7 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from queue import Empty, SimpleQueue
 from typing import Any, Literal
 
@@ -81,16 +81,18 @@ class ConsoleOptions:
     camera_fps: float = 30.0  # JPEG frames per second for the page's panes
     jpeg_quality: int = 80
     history_s: float = 6.0
-    match_min_score: float = 0.3
+    # The planner's settings (servo.planning.PlanningOptions, whose defaults these are).
+    match_min_score: float = PlanningOptions.match_min_score
     # Stereo matches are searched within this distance of the clicked pixel along the
     # epipolar line: both cameras aim at the fold, so the tissue's depth range maps to a
     # small disparity range (measured -8..+15 px on the Table II bench).
-    match_search_px: float = 40.0
-    max_path_points: int = 2000
-    max_path_length_px: float = 4000.0
-    max_speed_px_s: float = 2000.0
-    path_step_px: float = 2.0
-    nominal_px_per_mm: float = 20.8  # f / working distance (1100 px / 53 mm): for mm/s paths
+    match_search_px: float = PlanningOptions.match_search_px
+    max_path_points: int = PlanningOptions.max_path_points
+    max_path_length_px: float = PlanningOptions.max_path_length_px
+    max_speed_px_s: float = PlanningOptions.max_speed_px_s
+    path_step_px: float = PlanningOptions.path_step_px
+    # f / working distance (1100 px / 53 mm): for mm/s paths
+    nominal_px_per_mm: float = PlanningOptions.nominal_px_per_mm
     # A loop step that starts this late, or computes this long, latches loop_overrun. A
     # general-purpose OS under load delays the 2 ms loop by up to 20-60 ms now and then
     # (measured: python -m tools.soak); a real installation needs a real-time kernel.
@@ -167,12 +169,8 @@ class Console:
             self.calibration, image_size_px=self.size_px, kinematics=self.loop.kinematics,
             angle_limit_rad=self.bench.driver.angle_limit_rad,
             zone_violation=self.loop.zone_violation,
-            options=PlanningOptions(
-                match_min_score=opts.match_min_score, match_search_px=opts.match_search_px,
-                max_path_points=opts.max_path_points,
-                max_path_length_px=opts.max_path_length_px,
-                max_speed_px_s=opts.max_speed_px_s, path_step_px=opts.path_step_px,
-                nominal_px_per_mm=opts.nominal_px_per_mm),
+            options=PlanningOptions(**{f.name: getattr(opts, f.name)
+                                       for f in fields(PlanningOptions)}),
             path_limits=self._path_limits())
         self._commands: SimpleQueue[tuple[Callable[[], Any], Future]] = SimpleQueue()
         self._stop = threading.Event()
