@@ -26,8 +26,10 @@ Scheduling
     permits (root, or ``CAP_SYS_NICE``, or an ``rtprio`` limit), else ``nice -10``, else
     none; what was obtained is in ``GET /api/state`` as ``loop_process.priority``. Linux
     throttles real-time threads to 95 % of the CPU, so a runaway loop cannot lock the
-    machine. The Console freezes the start-up objects out of the garbage collector's scans
-    (``gc.freeze``).
+    machine. Start-up objects are frozen out of the garbage collector's scans
+    (``gc.freeze``) and full collections are made rare (:data:`GC_FULL_EVERY`): with one
+    core busy, p99 step interval 3.8 ms and max 22.7 ms, against 4.5 and 30.3 ms with
+    CPython's default (``tools.loop_benchmark --busy 1 --loop-process``, 15 s).
 
 Liveness and the laser watchdog
     After every step the child writes the time (``CLOCK_MONOTONIC``, shared by processes)
@@ -49,6 +51,7 @@ Liveness and the laser watchdog
 from __future__ import annotations
 
 import ctypes
+import gc
 import itertools
 import logging
 import multiprocessing as mp
@@ -81,6 +84,7 @@ _METHODS = frozenset({
 _PROPERTIES = frozenset({"running", "loop_hz", "fps", "session_id"})
 _BLOCKING = frozenset({"wait_jpeg"})  # may wait a second: a thread of its own, not the pool
 _FAULT = "loop_process"
+GC_FULL_EVERY = 1000  # gen-1 collections per full one (CPython's default: 10)
 HANG_S = 1.0  # no step for this long: hung (a long step is the loop's own loop_overrun)
 _SHARED = ("step_monotonic_s", "emitting", "steps")
 PR_SET_PDEATHSIG = 1
@@ -182,6 +186,11 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
         console.stop()
         return
     publish()
+    # Garbage collection under control: what start-up made leaves the collector's scans,
+    # and full collections (15-29 ms pauses of this process, measured) come 100 times
+    # less often; the young generations are collected as usual (about 1 ms).
+    gc.freeze()
+    gc.set_threshold(700, 10, GC_FULL_EVERY)
     conn.send(("ready", {
         "options": console.options, "calibration": console.calibration,
         "size_px": console.size_px, "safety": console.safety, "rig": console.opened.rig,
