@@ -101,6 +101,10 @@ def test_soak_prints_strict_json():
     (["--power-w", "-1"], "power_w"),
     (["--spot-diameter-mm", "0"], "diameter_mm"),
     (["--max-fluence-j-cm2", "-5"], "--max-fluence-j-cm2"),
+    (["--period-ms", "0"], "--period-ms"),
+    (["--period-ms", "nan"], "--period-ms"),
+    (["--loop-priority", "100"], "--loop-priority"),
+    (["--loop-watchdog-ms", "3"], "--loop-watchdog-ms"),
 ])
 def test_console_refuses_bad_recording_and_dose_options(argv, words, capsys):
     from app.__main__ import parse_args
@@ -118,3 +122,5 @@ def test_console_recording_and_dose_options_are_parsed():
                        "--max-fluence-j-cm2", "250"])
     assert (args.image_every, args.power_w, args.spot_diameter_mm,
             args.max_fluence_j_cm2) == (3, 4.0, 0.3, 250.0)
+    args = parse_args(["--period-ms", "1", "--loop-process", "--loop-watchdog-ms", "50"])
+    assert (args.period_ms, args.loop_process, args.loop_watchdog_ms) == (1.0, True, 50.0)
