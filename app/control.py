@@ -111,10 +111,9 @@ class ControlLease:
             lease = self._current(now)
             if lease is not None and lease.holder != client:
                 raise LeaseHeld(lease.holder, self._expiry(lease) - now)
-            if lease is None and self._lapsed is not None:
-                holder, ended = self._lapsed
-                if holder != client and now - ended < self.takeover_s:
-                    raise LeaseHeld(holder, self.takeover_s - (now - ended), lapsed=True)
+            reserved = self._reserved(now) if lease is None else None
+            if reserved is not None and reserved[0] != client:
+                raise LeaseHeld(*reserved, lapsed=True)
             taken = lease is None
             if taken:
                 lease = self._lease = _Lease(client, None, None)

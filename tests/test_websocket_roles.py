@@ -102,11 +102,10 @@ def test_heartbeat_gaps_are_measured_at_the_server(server, console):
     server. A client sends them on a fixed schedule (every 100 ms, then one 400 ms pause)
     without waiting for the replies, as the page's worker does."""
     url = f"ws://{server}/ws?token={TOKEN}&client=worker-gaps&role=presence"
-    # An earlier test's client may still hold the control lease (a heartbeating holder's
-    # lapses 0.3 s after its last heartbeat; a command lease 2 s after its command).
+    # An earlier test's client may still hold the control lease (a command lease lasts 2 s
+    # after its command; a heartbeating holder's stays reserved for it 2 s after it lapsed).
     wait_for(lambda: httpx.get(f"http://{server}/api/state", headers=AUTH, timeout=10)
           .json()["control"]["holder"] is None, 10.0, "the control lease to be free")
-    time.sleep(2.1)  # a lapsed heartbeating holder's lease is kept from others' heartbeats 2 s
     offsets = [0.1 * k for k in range(11)] + [1.4 + 0.1 * k for k in range(5)]
     with connect(url, open_timeout=5) as ws:
         t0 = time.monotonic()
