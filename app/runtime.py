@@ -807,7 +807,7 @@ class Console:
         paths, spd = self.plan_path(camera, points, speed_px_s)
         with self._planning():
             # Tissue coordinates once, for both the mm/s goal and the answer's length_mm.
-            mm = self.planner.tissue_mm(paths, lead=camera, mode=mode)
+            mm = self.planner.tissue_mm(paths, lead=camera)
             goals = self.planner.path_goals(camera, paths, spd, mode=mode,
                                             speed_mm_s=speed_mm_s, tissue_mm=mm)
         path = goals[-1].inner if isinstance(goals[-1], LeadGoal) else goals[-1]

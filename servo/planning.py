@@ -245,8 +245,7 @@ class TargetPlanner:
             return speed_px_s
         return speed_mm_s * self.px_per_mm(camera, at_px)
 
-    def tissue_mm(self, paths: Mapping[str, np.ndarray], *, lead: str, mode: Mode
-                  ) -> np.ndarray | None:
+    def tissue_mm(self, paths: Mapping[str, np.ndarray], *, lead: str) -> np.ndarray | None:
         """Tissue coordinates (N, 2) mm of a planned path's vertices: the lead image's rays
         through the calibrated tissue plane (:meth:`servo.stereo.MetricStereo.image2tissue_mm`),
         in mono and stereo; None without metric stereo.
@@ -255,8 +254,7 @@ class TargetPlanner:
         matched every few pixels and interpolated, about 1 px off the true correspondence
         here and there, and at a 5 mm baseline (disparity ~100 px) that made a path's
         length 3.7-5 % short against ray tracing; through the plane it is within 0.4 %
-        (``tests/test_planning.py``). ``mode`` is kept for the call sites (both modes give
-        the same answer)."""
+        (``tests/test_planning.py``)."""
         stereo = self.calibration.stereo
         if stereo is None:
             return None
@@ -368,8 +366,7 @@ class TargetPlanner:
         start = {c: p[0] for c, p in paths.items()}
         mm = None
         if speed_mm_s is not None:
-            mm = tissue_mm if tissue_mm is not None else self.tissue_mm(paths, lead=camera,
-                                                                        mode=mode)
+            mm = tissue_mm if tissue_mm is not None else self.tissue_mm(paths, lead=camera)
         try:
             if mm is not None:
                 path_goal = PathGoal.on_tissue(dict(paths), mm, speed_mm_s, lead=camera,

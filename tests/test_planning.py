@@ -158,7 +158,7 @@ def test_a_paths_tissue_length_matches_ray_tracing(bench, calibration, frames, m
 
     p = _planner(bench, calibration)
     paths, _ = p.plan_path("left", drawn, 100.0, frames, mode=mode)
-    mm = p.tissue_mm(paths, lead="left", mode=mode)
+    mm = p.tissue_mm(paths, lead="left")
     truth = truth_for_path(bench, paths["left"])
     assert truth is not None
     _, X_true, _ = truth
