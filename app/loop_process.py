@@ -192,7 +192,7 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
     gc.freeze()
     gc.set_threshold(700, 10, GC_FULL_EVERY)
     conn.send(("ready", {
-        "options": console.options, "calibration": console.calibration,
+        "calibration": console.calibration,
         "size_px": console.size_px, "safety": console.safety, "rig": console.opened.rig,
         "bench_name": console.bench.name, "priority": priority, "pid": os.getpid()}))
     try:

@@ -35,6 +35,8 @@ from websockets.sync.client import connect
 
 from tests._net import free_port
 
+from .page_benchmark import CHROMIUM, _busy
+
 __all__ = ["main", "run"]
 
 
@@ -62,7 +64,7 @@ def _page(base: str, token: str, stop: threading.Event) -> None:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path="/usr/bin/chromium",
+        browser = pw.chromium.launch(executable_path=CHROMIUM,
                                      args=["--no-sandbox", "--disable-gpu"])
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         page.goto(f"{base}/?token={token}")
@@ -106,8 +108,7 @@ def run(seconds: float = 20.0, *, busy: int = 0, loop_process: bool = False,
                                             daemon=True))
         for t in clients:
             t.start()
-        hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
-                for _ in range(busy)]
+        hogs = _busy(busy)
         time.sleep(2.0)  # streams and page running
         clock: dict[int, float] = {}
         first = httpx.get(f"{base}/api/state", headers=headers).json()
