@@ -81,6 +81,17 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                          "(default 1000 ms; a late step latches loop_overrun from 100 ms)")
     ap.add_argument("--specular", action="store_true",
                     help="render specular highlights on the simulated tissue (--bench sim)")
+    ap.add_argument("--tissue-motion", choices=["none", "breathing", "pulse", "all"],
+                    default="none",
+                    help="physiological motion of the simulated tissue (--bench sim): "
+                         "breathing 0.25 Hz, pulsation 1.2 Hz, or both (default none)")
+    ap.add_argument("--breathing-mm", type=float, default=2.0,
+                    help="breathing amplitude, peak (mm, default 2)")
+    ap.add_argument("--pulse-mm", type=float, default=0.2,
+                    help="pulsation amplitude, peak (mm, default 0.2)")
+    ap.add_argument("--tissue-tracking", choices=["auto", "on", "off"], default="auto",
+                    help="anchor targets, paths and zones to the tissue by its texture "
+                         "(auto: on when the simulated tissue moves)")
     ap.add_argument("--token", default=os.environ.get("LASER_CONSOLE_TOKEN"),
                     help="access token (default: $LASER_CONSOLE_TOKEN, else a random one)")
     ap.add_argument("--db", default=None,
@@ -137,6 +148,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         ap.error("--loop-watchdog-ms must be at least two periods")
     if args.specular and args.bench != "sim":
         ap.error("--specular is for --bench sim (a bench file sets [sim] specular)")
+    if args.tissue_motion != "none" and args.bench != "sim":
+        ap.error("--tissue-motion is for --bench sim (a bench file sets [sim] tissue_motion)")
+    for name in ("breathing_mm", "pulse_mm"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and 0 <= v <= 10):
+            ap.error(f"--{name.replace('_', '-')} must be in [0, 10] mm")
     return args
 
 
@@ -187,12 +204,18 @@ def _raise_system_exit(signum: int, frame: object) -> None:
     raise SystemExit(0)
 
 
+def _sim_options(args: argparse.Namespace) -> dict:
+    """The simulated scene's options of the command line (:func:`servo.assemble.sim_bench`)."""
+    return {"specular": args.specular, "tissue_motion": args.tissue_motion,
+            "breathing_mm": args.breathing_mm, "pulse_mm": args.pulse_mm}
+
+
 def _open(args: argparse.Namespace):
     """The bench of ``--bench``; a bench file or calibration that cannot be used exits 2
     with the reason."""
     try:
         if args.bench == "sim":
-            return sim_bench(specular=args.specular)
+            return sim_bench(**_sim_options(args))
         return open_bench(args.bench)
     except BenchFileError as exc:
         print(f"laser-console: {exc}", file=sys.stderr)
@@ -220,12 +243,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         image_fps=args.image_fps, image_every_n=args.image_every,
         image_codec=args.image_codec, max_sessions_gb=args.max_sessions_gb or None,
         power_w=args.power_w, spot_diameter_mm=args.spot_diameter_mm,
-        max_fluence_j_cm2=args.max_fluence_j_cm2)
+        max_fluence_j_cm2=args.max_fluence_j_cm2, tissue_tracking=args.tissue_tracking)
     if not args.loop_process:
         console = Console(options, bench=_open(args))
     else:
         console = RemoteConsole(
-            LoopProcessSpec(options, bench=args.bench, specular=args.specular,
+            LoopProcessSpec(options, bench=args.bench, sim=_sim_options(args),
                             fifo_priority=args.loop_priority),
             watchdog_s=None if args.loop_watchdog_ms is None else args.loop_watchdog_ms * 1e-3)
         try:

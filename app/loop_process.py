@@ -62,7 +62,7 @@ import signal
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from .runtime import CommandError, ConsoleOptions
@@ -102,13 +102,14 @@ class LoopProcessSpec:
     ----------
     options : the Console's options (period, mode, recording, dose, ...).
     bench : ``"sim"`` (the simulated Table II bench) or the path of a bench file (TOML).
-    specular : specular highlights on the simulated tissue (``bench="sim"`` only).
+    sim : the simulated scene's options (``bench="sim"`` only;
+        :func:`servo.assemble.sim_bench`: specular, tissue_motion, ...).
     fifo_priority : the ``SCHED_FIFO`` priority to ask for (1-99); 0 asks for none.
     """
 
     options: ConsoleOptions
     bench: str = "sim"
-    specular: bool = False
+    sim: dict = field(default_factory=dict)
     fifo_priority: int = 10
 
 
@@ -165,7 +166,7 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
     from .runtime import Console
 
     try:
-        opened = sim_bench(specular=spec.specular) if spec.bench == "sim" \
+        opened = sim_bench(**spec.sim) if spec.bench == "sim" \
             else open_bench(spec.bench)
         console = Console(spec.options, bench=opened)
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which exits with it

@@ -49,6 +49,7 @@ from servo.planning import PlanningError, PlanningOptions, TargetPlanner
 from servo.recording import SessionRecorder
 from servo.safety import SafetyConfig, SafetyError
 from servo.timing import MirrorLimits, image_gain_px_per_rad
+from servo.tissue_tracking import AnchoredGoal, TissueTracker
 
 from .frames import JpegEncoder, RateMeter
 from .heartbeats import HeartbeatMonitor
@@ -111,6 +112,9 @@ class ConsoleOptions:
     spot_diameter_mm: float = 0.5
     spot_profile: Literal["top_hat", "gaussian"] = "top_hat"
     max_fluence_j_cm2: float | None = None
+    # Anchor targets, paths and zones to the tissue (servo.tissue_tracking): "auto" is on
+    # when the simulated tissue moves (--tissue-motion), off on still or real benches.
+    tissue_tracking: Literal["auto", "on", "off"] = "auto"
 
 
 class Console:
@@ -158,11 +162,13 @@ class Console:
         self.loop = ServoLoop(self.bench, calibration=self.calibration,
                               config=LoopConfig(mode=opts.mode, period_s=opts.period_s),
                               safety=self.safety, clock=time.monotonic, health=self.health,
-                              dose=self.dose)
+                              dose=self.dose, tracking=self._tissue_tracker(opts))
         self.recorder: SessionRecorder | None = None
         self.images: ImageRecorder | None = None
         self._seen_laser = self.loop.laser
         self._seen_faults: tuple[str, ...] = ()
+        self._seen_anchor_lost: str | None = None
+        self._truth_st: dict[int, np.ndarray] = {}  # id(goal) -> clicked tissue point (sim)
         self.size_px = {c: self.bench.cameras.image_size_px(c)
                         for c in self.bench.cameras.camera_names}
         self.planner = TargetPlanner(
@@ -323,6 +329,11 @@ class Console:
             if self.recorder is not None:
                 self.recorder.event("calibration", "drifted" if not self._health_ok else "ok",
                                     self.health.message, t_s=tel.t_s)
+        lost = self.loop.anchor_problem
+        if lost != self._seen_anchor_lost:
+            self._seen_anchor_lost = lost
+            self._warn(lost + ": the laser cannot emit; click the target again"
+                       if lost else "tissue tracking found again")
         if tel.event == "spot_lost":
             self._warn("spot lost: mirror held")
         elif tel.event == "heartbeat_lost":
@@ -333,11 +344,23 @@ class Console:
         self._record(tel)
         return tel
 
+    def _tissue_tracker(self, opts: ConsoleOptions) -> TissueTracker | None:
+        if opts.tissue_tracking not in ("auto", "on", "off"):
+            raise ValueError(f"tissue_tracking must be 'auto', 'on' or 'off', got "
+                             f"{opts.tissue_tracking!r}")
+        sim = self.opened.sim
+        on = opts.tissue_tracking == "on" or (
+            opts.tissue_tracking == "auto" and sim is not None and sim.tissue_moves)
+        cams = tuple(c for c in ("left", "right") if c in self.bench.cameras.camera_names)
+        return TissueTracker(cams) if on else None
+
     def _loop_snapshot(self, faults: list[dict] | None = None) -> dict:
         loop = self.loop
         return {"pending_goals": loop.pending_goals, "enabled": loop.enabled,
                 "fire_conditions": loop.interlock.conditions.to_json(),
-                "faults": faults if faults is not None else [f.to_json() for f in loop.faults]}
+                "faults": faults if faults is not None else [f.to_json() for f in loop.faults],
+                "anchors": [a.to_json() for a in loop.anchors()],
+                "truth": self._truth_json()}
 
     def _record(self, tel: Telemetry) -> None:
         """Telemetry to the recorder (queued), and the laser/fault transitions as events."""
@@ -558,6 +581,8 @@ class Console:
             "faults": snap["faults"],
             "fire_conditions": snap["fire_conditions"],
             "zones": self.loop.zones.to_json(),
+            "tissue_tracking": self.loop.tracking is not None,
+            "anchors": snap["anchors"],
             "presence": self.heartbeats.summary(),
             "cameras": self.camera_health(),
             "calibration_health": self.calibration_health(),
@@ -566,6 +591,8 @@ class Console:
                 "session": self.recorder.session_id, "dropped": self.recorder.dropped,
                 "images": None if self.images is None else self.images.status(),
                 "problem": self.recording_problem()},
+            **({"truth": snap["truth"]} if self.opened.sim is not None
+               and self.opened.bench is self.opened.sim else {}),
         }
 
     # -- dose -------------------------------------------------------------------------------
@@ -719,8 +746,11 @@ class Console:
             raise CommandError(409, "the mode changed while the request was prepared")
         for g in goals:  # all checked (latched faults, zones) before anything is replaced
             self.loop.check_goal(g)
+        goals = [self.loop.anchored(g) for g in goals]  # and anchored to the tissue
         self.loop.clear_goals()
+        self._truth_st.clear()
         for g in goals:
+            self._note_truth(g)
             self.loop.add_goal(g)
         if not self.loop.enabled:
             self.loop.start()
@@ -749,15 +779,51 @@ class Console:
         goal = self.loop.goal
         if self.loop.config.mode != "stereo":
             raise CommandError(409, "corrections apply to the matched target in stereo mode")
-        if not isinstance(goal, LeadGoal) or goal.follower != camera or not isinstance(
-                goal.inner, PointGoal):
+        holder = goal.inner if isinstance(goal, LeadGoal) else None
+        anchor = holder.anchor if isinstance(holder, AnchoredGoal) else None
+        point = holder.inner if anchor is not None else holder
+        if holder is None or goal.follower != camera or not isinstance(point, PointGoal):
             raise CommandError(409, f"no matched target in the {camera} image to correct")
-        pixels = dict(goal.inner.pixels)
-        pixels[camera] = uv
+        now = {c: (p if anchor is None else anchor.map(c, p)) for c, p in point.pixels.items()}
+        now[camera] = uv
         with self._planning():
-            self.planner.check_reachable(pixels, label="corrected target")
-        goal.inner = PointGoal(pixels)
-        return {"targets": self._targets_json(pixels), "lead": goal.lead}
+            self.planner.check_reachable(now, label="corrected target")
+        drawn = dict(point.pixels)
+        drawn[camera] = uv if anchor is None else anchor.unmap(camera, uv)
+        if anchor is None:
+            goal.inner = PointGoal(drawn)
+        else:
+            holder.inner = PointGoal(drawn)
+        return {"targets": self._targets_json(now), "lead": goal.lead}
+
+    # -- ground truth of the simulated bench (tests, benchmarks) ---------------------------
+    def _note_truth(self, goal: Goal) -> None:
+        """On the simulated bench: the tissue point a point target was clicked on (the lead
+        camera's pixel, as drawn), to say where it is now (``truth`` in the state)."""
+        sim = self.opened.sim
+        if sim is None or self.opened.bench is not sim:
+            return
+        lead = goal.lead if isinstance(goal, LeadGoal) else self.loop.config.cameras[0]
+        inner = goal.inner if isinstance(goal, LeadGoal) else goal
+        inner = inner.inner if isinstance(inner, AnchoredGoal) else inner
+        if isinstance(inner, PointGoal):
+            # The point shown in the last frame (the one the goal was anchored in).
+            frame = self.loop.last_grab.get(lead)
+            st = sim.tissue_point(lead, inner.pixels[lead],
+                                  time_s=None if frame is None else frame.stamp_s)
+            if st is not None:
+                self._truth_st[id(goal)] = st
+
+    def _truth_json(self) -> dict | None:
+        """``{target_mm, spot_mm}`` (world frame, mm) on the simulated bench, else None."""
+        sim = self.opened.sim
+        if sim is None or self.opened.bench is not sim:
+            return None
+        goal = self.loop.goal
+        st = None if goal is None else self._truth_st.get(id(goal))
+        spot = sim.spot_mm() if sim.laser_on else None
+        return {"target_mm": None if st is None else sim.tissue_point_mm(st).tolist(),
+                "spot_mm": None if spot is None else spot.tolist()}
 
     def set_targets(self, camera: str, points: Sequence[Sequence[float]]) -> dict:
         """Targets visited in order (each when the one before is reached); all-or-nothing."""

@@ -20,6 +20,7 @@ from typing import Any, Literal
 
 import cv2
 import numpy as np
+from pydantic import ValidationError
 
 from .bench_calibration import CalibrationLimits, CalibrationRejected, load_calibration
 from .benchfile import SIM_BENCH, BenchFileError, BenchSpec, SimSpec, load_bench_spec
@@ -100,11 +101,21 @@ def _resolve(base: Path, name: str | None) -> Path | None:
 
 
 def sim_bench(*, specular: bool = False, camera_fps: float | None = 100.0,
-              surface: Literal["plane", "sphere"] = "plane") -> OpenedBench:
-    """The simulated Table II bench, calibrated (``--bench sim``, with these scene options)."""
+              surface: Literal["plane", "sphere"] = "plane",
+              tissue_motion: Literal["none", "breathing", "pulse", "all"] = "none",
+              breathing_mm: float = 2.0, pulse_mm: float = 0.2) -> OpenedBench:
+    """The simulated Table II bench, calibrated (``--bench sim``, with these scene options;
+    ``tissue_motion``: :func:`servo.sim.motion.tissue_motion`). ValueError names a bad
+    option."""
     spec = load_bench_spec(SIM_BENCH)
-    spec = spec.model_copy(update={"sim": SimSpec(surface=surface, specular=specular,
-                                                  camera_fps=camera_fps)})
+    try:
+        sim = SimSpec(surface=surface, specular=specular, camera_fps=camera_fps,
+                      tissue_motion=tissue_motion, breathing_mm=breathing_mm,
+                      pulse_mm=pulse_mm)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise ValueError(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}") from None
+    spec = spec.model_copy(update={"sim": sim})
     return _open(spec, SIM_BENCH, calibrated=True)
 
 
@@ -179,8 +190,13 @@ def _open_simulated(spec: BenchSpec, path: Path) -> OpenedBench:
     cfg = DriverConfig(gain_rad_per_v=m.gain_rad_per_v, voltage_range_v=m.voltage_range_v,
                        angle_limit_rad=m.angle_limit_rad, slew_rad_s=m.slew_rad_s,
                        max_rate_rad_s=m.max_rate_rad_s, bandwidth_hz=m.bandwidth_hz)
+    from .sim.motion import tissue_motion
+
+    motion = tissue_motion(spec.sim.tissue_motion, breathing_mm=spec.sim.breathing_mm,
+                           pulse_mm=spec.sim.pulse_mm)
     sim = SimulatedBench(_sim_rig(spec), render=RenderConfig(specular=spec.sim.specular),
-                         driver_config=cfg, camera_fps=spec.sim.camera_fps)
+                         driver_config=cfg, camera_fps=spec.sim.camera_fps,
+                         tissue_motion=motion)
     sim.name = spec.name
     if spec.cameras.left.backend == "sim":
         if spec.cameras.right is None:

@@ -250,6 +250,13 @@ class SimSpec(_Strict):
     specular: bool = False
     camera_fps: PositiveFloat | None = Field(100.0, description="exposures per second of "
                                                                 "the simulated cameras")
+    tissue_motion: Literal["none", "breathing", "pulse", "all"] = Field(
+        "none", description="physiological motion of the simulated tissue "
+                            "(servo.sim.motion)")
+    breathing_mm: float = Field(2.0, ge=0, le=10, allow_inf_nan=False,
+                                description="breathing amplitude (peak, mm)")
+    pulse_mm: float = Field(0.2, ge=0, le=10, allow_inf_nan=False,
+                            description="pulsation amplitude (peak, mm)")
 
 
 class BenchSpec(_Strict):

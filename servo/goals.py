@@ -293,8 +293,9 @@ class LeadGoal:
         return {self.lead: lead_px, self.follower: follow}
 
     def desired_velocity(self, t_rel_s: float) -> dict[str, np.ndarray]:
-        """The inner goal's (zero once it is finished, while the end point is refined)."""
-        if self.inner.finished(t_rel_s):
+        """The inner goal's (zero once it is finished, while the end point is refined; but
+        a goal anchored to moving tissue still moves with it)."""
+        if self.inner.finished(t_rel_s) and not hasattr(self.inner, "anchor"):
             return {c: np.zeros(2) for c in self.cameras}
         v = desired_velocity(self.inner, t_rel_s)
         return {self.lead: v[self.lead], self.follower: v[self.follower]}
@@ -303,15 +304,26 @@ class LeadGoal:
         return self.inner.finished(t_rel_s)
 
 
+def _unwrap(goal: Goal):
+    """The point or path goal inside a :class:`LeadGoal` and an anchor
+    (:class:`servo.tissue_tracking.AnchoredGoal`), and the anchored goal (or None)."""
+    inner = goal.inner if isinstance(goal, LeadGoal) else goal
+    anchored = inner if hasattr(inner, "anchor") else None
+    return (inner.inner if anchored is not None else inner), anchored
+
+
 def goal_pixels(goal: Goal) -> dict[str, np.ndarray]:
     """Every pixel a goal may ask for, per camera: (N, 2) (a point: N = 1; a path: its
-    vertices). For no-fire-zone checks."""
-    inner = goal.inner if isinstance(goal, LeadGoal) else goal
+    vertices), where they are now for a goal anchored to moving tissue. For no-fire-zone
+    checks."""
+    inner, anchored = _unwrap(goal)
     if isinstance(inner, PathGoal):
-        return dict(inner.paths)
-    if isinstance(inner, PointGoal):
-        return {c: p.reshape(1, 2) for c, p in inner.pixels.items()}
-    raise TypeError(f"unknown goal type {type(goal).__name__}")
+        out = dict(inner.paths)
+    elif isinstance(inner, PointGoal):
+        out = {c: p.reshape(1, 2) for c, p in inner.pixels.items()}
+    else:
+        raise TypeError(f"unknown goal type {type(goal).__name__}")
+    return out if anchored is None else anchored.map_pixels(out)
 
 
 def tracking_error_px(goal: Goal, t_rel_s: float, spots: dict[str, np.ndarray],
@@ -319,7 +331,8 @@ def tracking_error_px(goal: Goal, t_rel_s: float, spots: dict[str, np.ndarray],
     """How far the spot is from where the goal wants it, per camera (px): the distance to
     the desired pixel for a point (and at a path's end), to the path itself while a path is
     being followed (the fire tolerance is then about the path, not the moving point)."""
-    inner = goal.inner if isinstance(goal, LeadGoal) else goal
+    inner, anchored = _unwrap(goal)
     if isinstance(inner, PathGoal) and not inner.finished(t_rel_s):
-        return {c: distance_to_polyline_px(inner.paths[c], spots[c]) for c in desired}
+        paths = inner.paths if anchored is None else anchored.map_pixels(inner.paths)
+        return {c: distance_to_polyline_px(paths[c], spots[c]) for c in desired}
     return {c: float(np.hypot(*(spots[c] - desired[c]))) for c in desired}

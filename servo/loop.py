@@ -45,9 +45,18 @@ from .detect import Spot, SpotDetector
 from .devices import Bench, Frame, GroundTruth
 from .dose import DoseTracker
 from .geometry import pixels2bearings
-from .goals import Goal, PointGoal, desired_velocity, goal_pixels, tracking_error_px
+from .goals import (
+    Goal,
+    LeadGoal,
+    PathGoal,
+    PointGoal,
+    desired_velocity,
+    goal_pixels,
+    tracking_error_px,
+)
 from .mirror import TipTiltGeometry
 from .safety import FireConditions, LaserInterlock, LaserState, SafetyConfig, SafetyError
+from .tissue_tracking import Anchor, AnchoredGoal, AnchorError, TissueTracker
 from .zones import NoFireZone, ZoneSet
 
 __all__ = ["Bench", "LoopConfig", "ServoLoop", "ServoState", "Telemetry"]
@@ -61,6 +70,14 @@ MODE_CAMERAS: dict[str, tuple[str, ...]] = {"mono": ("left",), "stereo": ("left"
 # The calibration check counts spot pairs only while the mirror turns slower than this: at
 # 0.02 rad/s (about 44 px/s in the image) a camera 10 ms late sees the spot 0.4 px away.
 HEALTH_STILL_RAD_S = 0.02
+
+
+def _anchor_of(goal) -> Anchor | None:
+    """The anchor of a goal anchored to the tissue (itself, or inside a LeadGoal)."""
+    for g in (goal, getattr(goal, "inner", None)):
+        if isinstance(g, AnchoredGoal):
+            return g.anchor
+    return None
 
 
 def _finite(*values) -> bool:
@@ -174,6 +191,11 @@ class ServoLoop:
     dose : the fluence on the tissue (:class:`servo.dose.DoseTracker`), fed every period with
         the spot's tissue position; with a fluence limit the laser does not emit where one
         more period would pass it. ``None``: not counted.
+    tracking : tissue tracking (:class:`servo.tissue_tracking.TissueTracker`) of the mode's
+        cameras: every new goal and zone is anchored to the tissue where it was drawn and
+        moves with it (the tissue's image velocity fed forward to the law); the laser does
+        not emit while an anchor is lost (fire condition ``anchored``). ``None``: goals and
+        zones stay on their pixels (still tissue, the paper's setting).
     """
 
     def __init__(
@@ -188,8 +210,12 @@ class ServoLoop:
         clock: Callable[[], float] | None = None,
         health: CalibrationHealth | None = None,
         dose: DoseTracker | None = None,
+        tracking: TissueTracker | None = None,
     ) -> None:
         self.bench = bench
+        self.tracking = tracking
+        self._zone_anchors: dict[int, tuple[Anchor, np.ndarray]] = {}
+        self.anchor_problem: str | None = None  # why an anchor in use is lost (None: all ok)
         self.cameras = bench.cameras
         self.kinematics = kinematics if kinematics is not None else bench.kinematics
         self._truth = bench if isinstance(bench, GroundTruth) else None
@@ -292,6 +318,7 @@ class ServoLoop:
         """Replace all goals by one desired spot (pixels per camera of the mode)."""
         goal = PointGoal(self._check_pixels(pixels))
         self.check_goal(goal)
+        goal = self.anchored(goal)
         self._goals.clear()
         self._armed_motion = False
         self._note_armed_motion()
@@ -330,9 +357,24 @@ class ServoLoop:
         zone, i = crossing
         return zone, i, "path point" if len(pts[zone.camera]) > 1 else "target"
 
+    def anchored(self, goal: Goal, *, label: str = "target") -> Goal:
+        """``goal`` anchored to the tissue where it was drawn (with tissue tracking; as it
+        is without). SafetyError when too little texture is tracked around it."""
+        if self.tracking is None or _anchor_of(goal) is not None:
+            return goal
+        inner = goal.inner if isinstance(goal, LeadGoal) else goal
+        try:
+            anchor = self.tracking.anchor(goal_pixels(inner), label=label)
+        except AnchorError as exc:
+            raise SafetyError(f"cannot anchor the {exc}") from None
+        wrapped = AnchoredGoal(inner, anchor)
+        return replace(goal, inner=wrapped) if isinstance(goal, LeadGoal) else wrapped
+
     def add_goal(self, goal: Goal) -> None:
         """Queue a goal; it starts when the ones before it are reached."""
         self.check_goal(goal)
+        goal = self.anchored(goal, label="path" if isinstance(
+            getattr(goal, "inner", goal), PathGoal) else "target")
         self._note_armed_motion()
         if self._goal is None:
             self._start_goal(goal)
@@ -343,6 +385,7 @@ class ServoLoop:
         goals = [PointGoal(self._check_pixels(t)) for t in targets]  # validate all first
         for g in goals:
             self.check_goal(g)
+        goals = [self.anchored(g) for g in goals]
         for g in goals:
             self.add_goal(g)
 
@@ -474,7 +517,36 @@ class ServoLoop:
         if camera not in self.config.cameras:
             raise ValueError(f"camera {camera!r} is not used in {self.config.mode} mode: a "
                              "zone drawn there could not be enforced")
-        return self.zones.add(camera, points_px)
+        if self.tracking is None:
+            return self.zones.add(camera, points_px)
+        from .zones import check_polygon
+
+        polygon = check_polygon(points_px)
+        closed = np.vstack([polygon, polygon[:1]])
+        try:
+            anchor = self.tracking.anchor({camera: closed}, label="no-fire zone")
+        except AnchorError as exc:
+            raise SafetyError(f"cannot anchor the {exc}") from None
+        zone = self.zones.add(camera, polygon)
+        self._zone_anchors[zone.id] = (anchor, polygon)
+        return zone
+
+    def _move_zones(self) -> None:
+        """Zones anchored to the tissue: their polygons where the tissue is now."""
+        live = {z.id for z in self.zones}
+        for zid in list(self._zone_anchors):
+            if zid not in live:
+                del self._zone_anchors[zid]  # deleted: its anchor goes with it
+                continue
+            anchor, drawn = self._zone_anchors[zid]
+            camera = next(iter(anchor.cameras))
+            self.zones.move(zid, anchor.map(camera, drawn))
+
+    def anchors(self) -> list[Anchor]:
+        """The anchors in use: the current and queued goals', the zones'."""
+        out = [a for g in ([self._goal] if self._goal is not None else []) + list(self._goals)
+               if (a := _anchor_of(g)) is not None]
+        return out + [a for a, _ in self._zone_anchors.values()]
 
     # -- the loop ---------------------------------------------------------------------------
     def _sense(self) -> dict[str, Spot | None | np.ndarray]:
@@ -562,6 +634,8 @@ class ServoLoop:
             gone = [c for c in cfg.cameras if uv[c] is None]
             found.append(("spot_lost", f"no spot in the {', '.join(gone)} image for "
                                        f"{self._lost_n} frames"))
+        if self.tracking is not None and self._new_frame:
+            self._track_tissue(uv, found)
         budget = self.safety.overrun_s
         overrun = (f"step started {late_s * 1e3:.1f} ms late"
                    if budget is not None and late_s > budget else None)
@@ -669,6 +743,23 @@ class ServoLoop:
         self._n.iteration += 1
         return tel
 
+    def _track_tissue(self, uv: dict, found: list[tuple[str, str]]) -> None:
+        """Follow the tissue into the new frames; move the anchored zones; note an anchor
+        that is lost (the fire condition ``anchored`` reads it)."""
+        grab = self.last_grab
+        cams = [c for c in self.tracking.cameras if c in grab]
+        if len(cams) < len(self.tracking.cameras):
+            return
+        try:
+            self.tracking.update({c: grab[c].image for c in cams},
+                                 {c: grab[c].stamp_s for c in cams}, {c: uv.get(c) for c in cams})
+            self._move_zones()
+        except Exception as exc:  # a tracking failure is a fault, not a crash
+            found.append(("internal_error", f"tissue tracking failed: {exc}"))
+            return
+        lost = [a.reason for a in self.anchors() if not a.ok]
+        self.anchor_problem = lost[0] if lost else None
+
     def _hold(self, found: list[tuple[str, str]]) -> None:
         """Hold the mirror; a driver that raises adds an ``internal_error`` to ``found``."""
         try:
@@ -701,6 +792,7 @@ class ServoLoop:
             under_fluence_limit=self.dose is None or self.interlock.state == "standby"
             or not self.dose.blocks(max(4 * self.config.period_s,
                                         self.dose.last_interval_s or 0.0)),
+            anchored=all(a.ok for a in self.anchors()),
         )
         self.interlock.update(now, cond)
 

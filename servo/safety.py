@@ -113,6 +113,9 @@ class FireConditions:
     # One more period here keeps every tissue cell under the fluence limit (servo.dose);
     # true when no limit is set.
     under_fluence_limit: bool = False
+    # What the goal and the zones are anchored to is tracked on the tissue
+    # (servo.tissue_tracking); true when nothing is anchored (tissue tracking off).
+    anchored: bool = False
 
     @property
     def all_hold(self) -> bool:

@@ -136,6 +136,18 @@ class ZoneSet:
         self._next_id += 1
         return zone
 
+    def move(self, zone_id: int, points_px: np.ndarray) -> NoFireZone:
+        """The zone ``zone_id`` with its polygon where the tissue has carried it (same id,
+        same vertex count; :mod:`servo.tissue_tracking`). KeyError for an unknown id."""
+        z = self._zones[zone_id]
+        p = np.asarray(points_px, float).reshape(-1, 2)
+        if p.shape != z.polygon_px.shape or not np.all(np.isfinite(p)):
+            raise ValueError(f"zone {zone_id}: a moved polygon must have its "
+                             f"{len(z.polygon_px)} finite vertices")
+        moved = NoFireZone(z.id, z.camera, p)
+        self._zones[zone_id] = moved
+        return moved
+
     def remove(self, zone_id: int) -> NoFireZone:
         """Raises KeyError for an unknown id."""
         if zone_id not in self._zones:

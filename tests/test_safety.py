@@ -30,7 +30,7 @@ PERIOD_S = LoopConfig().period_s
 HEARTBEAT_EVERY_S = 0.05  # simulated seconds between heartbeats (the page sends 100 ms)
 ALL_HOLD = FireConditions(armed=True, presence=True, tracked=True, on_target=True,
                           outside_zones=True, no_fault=True, calibrated=True,
-                          under_fluence_limit=True)
+                          under_fluence_limit=True, anchored=True)
 
 
 # -- fixtures and helpers --------------------------------------------------------------------
@@ -144,7 +144,7 @@ def test_interlock_emits_only_with_every_condition():
     il, laser = _armed_interlock()
     assert _update(il, 0.01) == "emitting" and laser.emitting
     for name in ("armed", "presence", "tracked", "on_target", "outside_zones", "no_fault",
-                 "calibrated"):
+                 "calibrated", "under_fluence_limit", "anchored"):
         cond = FireConditions(**{**ALL_HOLD.to_json(), name: False})
         assert cond.unmet() == [name] and not cond.all_hold
         assert il.update(0.02, cond) == "ready" and not laser.emitting

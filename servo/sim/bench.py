@@ -18,10 +18,13 @@ from ..detect import SpotDetector
 from ..devices import CameraStats, Frame
 from .laser import SimulatedTreatmentLaser
 from .mirror import DriverConfig, SimulatedMirrorDriver
-from .render import CameraRenderer, RenderConfig
+from .motion import MovingSurface, TissueMotion
+from .render import CameraRenderer, MovingTissueRenderer, RenderConfig
 from .rig import BeamTrace, Rig, SpotView, table2_rig
 
 __all__ = ["SimulatedBench", "SimulatedCameras"]
+
+_STEEL = (112, 110, 108)  # BGR of an instrument's shaft over the tissue
 
 
 class SimulatedCameras:
@@ -72,6 +75,8 @@ class SimulatedBench:
         same arrays), as a real camera slower than the loop does; the loop then reuses
         its detection. The console uses this so that the 2 ms loop keeps its period on a
         small machine.
+    tissue_motion : physiological motion of the tissue (:mod:`servo.sim.motion`) in bench
+        time; ``None``: still (also when the rig's tissue already moves, it keeps its own).
     """
 
     def __init__(
@@ -83,26 +88,37 @@ class SimulatedBench:
         initial_rad: Sequence[float] = (0.0, 0.0),
         surface: Literal["plane", "sphere"] = "plane",
         camera_fps: float | None = None,
+        tissue_motion: TissueMotion | None = None,
     ) -> None:
         if camera_fps is not None and not (np.isfinite(camera_fps) and camera_fps > 0):
             raise ValueError(f"camera_fps must be positive and finite, got {camera_fps!r}")
         self.camera_fps = camera_fps
         self._next_exposure_s = 0.0
         self.rig = rig if rig is not None else table2_rig(surface=surface)
+        if tissue_motion is not None and tissue_motion.moving:
+            self.rig = copy.copy(self.rig)
+            rest = self.rig.tissue
+            self.rig.tissue = MovingSurface(rest.rest if isinstance(rest, MovingSurface)
+                                            else rest, tissue_motion)
         self.driver = SimulatedMirrorDriver(driver_config or DriverConfig(),
                                             tuple(float(a) for a in initial_rad))
         self.render_config = render
-        self.renderers: dict[str, CameraRenderer] = {}
-        if render is not None:
-            self.renderers = {c: CameraRenderer(self.rig, c, render) for c in self.rig.cameras}
         self.time_s = 0.0
+        self.renderers: dict[str, CameraRenderer] = {}
+        self._make_renderers()
         self.occluded: set[str] = set()  # cameras whose view of the spot is blocked (tests)
         self.frozen: set[str] = set()  # cameras that keep delivering their last frame (tests)
+        # Camera -> (H, W) bool: pixels covered by an instrument (flat steel grey; tests of
+        # the tissue tracking: texture hidden, the spot itself where it is not covered).
+        self.covers: dict[str, np.ndarray] = {}
         self.laser_on = True  # the aiming beam
         self.treatment = SimulatedTreatmentLaser()  # gated by the loop's interlock
         self._last: dict[str, tuple[float, object]] = {}  # camera -> (stamp_s, frame/spot)
         self._seq: dict[str, int] = {}
         self.cameras = SimulatedCameras(self)
+        self._dt_s = 0.0  # the last advance (predicts when the next exposure is grabbed)
+        self._executor = None
+        self._ahead = None  # (bench time, future of {camera: clean frame})
         self.name = "simulated Table II bench"
 
     @property
@@ -123,9 +139,60 @@ class SimulatedBench:
         target moved to another depth)."""
         self.rig = copy.copy(self.rig)
         self.rig.tissue = self.rig.tissue.shifted(float(offset_mm))
+        self._make_renderers()
+
+    def _make_renderers(self) -> None:
+        self._ahead = None  # rendered for the renderers replaced here
+        self.renderers = {}
         if self.render_config is not None:
-            self.renderers = {c: CameraRenderer(self.rig, c, self.render_config)
-                              for c in self.rig.cameras}
+            cls = MovingTissueRenderer if self.tissue_moves else CameraRenderer
+            self.renderers = {c: cls(self.rig, c, self.render_config) for c in self.rig.cameras}
+
+    # -- the tissue and its motion (ground truth) -------------------------------------------
+    @property
+    def tissue_moves(self) -> bool:
+        return isinstance(self.rig.tissue, MovingSurface)
+
+    @property
+    def tissue_motion(self) -> TissueMotion | None:
+        return self.rig.tissue.motion if self.tissue_moves else None
+
+    def tissue_point(self, camera: str, uv_px: Sequence[float], *,
+                     time_s: float | None = None) -> np.ndarray | None:
+        """Material coordinates (2,) mm (:mod:`servo.sim.motion`) of the tissue point seen
+        at pixel ``uv_px`` of ``camera`` (through the auxiliary mirror) at ``time_s``
+        (default now; a frame's ``stamp_s`` for the point shown in that frame), None where
+        the pixel does not see the tissue."""
+        cam = self.rig.cameras[camera]
+        uv = np.asarray(uv_px, float)
+        d = cam.w_T_c[:3, :3] @ np.linalg.inv(cam.K) @ np.array([uv[0], uv[1], 1.0])
+        d = d / np.linalg.norm(d)
+        t1, inside = self.rig.aux.intersect(cam.centre_mm[None], d[None])
+        if not inside[0]:
+            return None
+        P = cam.centre_mm + t1[0] * d
+        n = self.rig.aux.normal
+        d2 = d - 2.0 * (d @ n) * n
+        tissue = self.rig.tissue
+        if time_s is not None and isinstance(tissue, MovingSurface):
+            tissue = MovingSurface(tissue.rest, tissue.motion, time_s=time_s)
+        t2 = tissue.intersect(P[None], d2[None])[0]
+        if not np.isfinite(t2):
+            return None
+        return tissue.texture_coords(P + t2 * d2)[0]
+
+    def tissue_point_mm(self, st_mm: Sequence[float]) -> np.ndarray:
+        """World position (3,) mm now of the material point ``st_mm`` (2,)."""
+        st = np.asarray(st_mm, float)[None]
+        tissue = self.rig.tissue
+        if isinstance(tissue, MovingSurface):
+            return tissue.material2world_mm(st)[0]
+        return MovingSurface(tissue, TissueMotion()).material2world_mm(st)[0]
+
+    def spot_mm(self) -> np.ndarray | None:
+        """Where the beam hits the tissue now (3,) mm, None when it misses."""
+        trace, _ = self.truth()
+        return None if trace.outcome != "hit" else np.asarray(trace.spot_mm, float)
 
     def m_z(self) -> np.ndarray:
         """Beam direction (3,) in the mirror frame from the driver's measured angles: the
@@ -167,22 +234,64 @@ class SimulatedBench:
             self._next_exposure_s = max(self._next_exposure_s + 1.0 / self.camera_fps,
                                         self.time_s)
         _, views = self.truth()
+        cleans = self._rendered_ahead()
         out = {}
         for c, r in self.renderers.items():
             show = self.laser_on and c not in self.occluded
-            out[c] = self._fresh(c, lambda r=r, c=c, show=show: self._new_frame(
-                c, r.render(views[c] if show else None)))
+            kw = {"clean": cleans[c]} if cleans is not None else {}
+            out[c] = self._fresh(c, lambda r=r, c=c, show=show, kw=kw: self._new_frame(
+                c, self._covered(c, r.render(views[c] if show else None, **kw))))
+        self._render_ahead()
         return out
 
+    def _covered(self, camera: str, image: np.ndarray) -> np.ndarray:
+        mask = self.covers.get(camera)
+        if mask is not None:
+            image[mask] = _STEEL
+        return image
+
+    # Moving tissue at a camera rate: the next exposure's tissue (2-3 ms per camera) is
+    # rendered ahead in a worker thread (OpenCV releases the GIL), so the loop step that
+    # grabs it only draws the spot, as a real camera delivers a finished frame.
+    def _render_ahead(self) -> None:
+        if not (self.tissue_moves and self.camera_fps is not None and self._dt_s > 0):
+            return
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="sim-render")
+        # The next exposure is taken at the first step at or after _next_exposure_s.
+        k = max(1, int(np.ceil((self._next_exposure_s - self.time_s) / self._dt_s - 1e-6)))
+        t = self.time_s + k * self._dt_s
+        renderers = dict(self.renderers)
+        self._ahead = (t, self._executor.submit(
+            lambda: {c: r.clean_frame(t) for c, r in renderers.items()}))
+
+    def _rendered_ahead(self) -> dict[str, np.ndarray] | None:
+        if self._ahead is None:
+            return None
+        t, fut = self._ahead
+        self._ahead = None
+        if abs(t - self.time_s) > 1e-6:  # not the instant it was rendered for
+            fut.cancel()
+            return None
+        return fut.result()
+
     def advance(self, dt_s: float) -> None:
+        self._dt_s = dt_s
         self.driver.advance(dt_s)
         self.treatment.advance(dt_s)
         self.time_s += dt_s
+        if self.tissue_moves:
+            self.rig.tissue.time_s = self.time_s
 
     def close(self) -> None:
-        """Laser off, mirror held (the simulated devices have nothing to release)."""
+        """Laser off, mirror held; the renderer's worker thread (moving tissue) stopped."""
         self.treatment.set_emission(False)
         self.driver.hold()
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
 
     def settle(self, duration_s: float = 0.05, dt_s: float = 0.002) -> None:
         """Let ``duration_s`` pass, longer if needed (up to 2 s) for the rate-limited mirror
@@ -208,13 +317,16 @@ class SimulatedBench:
         det = detector or SpotDetector()
         benches: dict[float, SimulatedBench] = {}
 
+        # A moving bench is calibrated on the tissue at rest (a still target where it is).
+        rest = self.rig.tissue.rest if self.tissue_moves else self.rig.tissue
+
         def at_depth(offset: float) -> SimulatedBench:
             if offset not in benches:
-                if offset == 0.0:
+                if offset == 0.0 and not self.tissue_moves:
                     benches[offset] = self
                 else:
                     rig = copy.copy(self.rig)
-                    rig.tissue = self.rig.tissue.shifted(offset)
+                    rig.tissue = rest.shifted(offset)
                     benches[offset] = SimulatedBench(rig, render=self.render_config,
                                                      driver_config=self.driver.config)
             return benches[offset]

@@ -1,0 +1,327 @@
+"""Moving tissue (issue 13): the simulated motion, its rendering, and the tissue tracking
+that keeps targets, paths and zones on the tissue, against the bench's ground truth.
+
+The ground truth is computed independently of the tracking: a tissue point is named by its
+material coordinates (:mod:`servo.sim.motion`), placed in the world by the motion model, and
+projected into a camera through the mirror's reflection (``w_D``), not by ray tracing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from servo.geometry import transform_points
+from servo.goals import PathGoal
+from servo.loop import LoopConfig, ServoLoop
+from servo.sim import SimulatedBench
+from servo.sim.motion import MovingSurface, TissueMotion, tissue_motion
+from servo.sim.render import _mirror_rays, _texture_maps
+from servo.tissue_tracking import TissueTracker, TrackingConfig
+
+PERIOD_S = 0.002
+
+
+def _project(bench: SimulatedBench, camera: str, X_mm: np.ndarray) -> np.ndarray:
+    """Pixel (2,) of a world point seen through the auxiliary mirror (its mirror image)."""
+    return bench.rig.cameras[camera].project(
+        transform_points(bench.rig.aux.w_D, np.atleast_2d(X_mm)))[0]
+
+
+def _moving_bench(preset: str = "all", **kw) -> SimulatedBench:
+    return SimulatedBench(tissue_motion=tissue_motion(preset), camera_fps=100.0, **kw)
+
+
+# -- the motion model -------------------------------------------------------------------------
+def test_presets_have_the_asked_amplitudes_and_frequencies():
+    t = np.arange(0.0, 20.0, 0.005)
+    breath = tissue_motion("breathing", breathing_mm=2.0)
+    d = np.array([breath.offset_stn_mm(x) for x in t])
+    assert np.linalg.norm(d, axis=1).max() == pytest.approx(2.0, abs=1e-3)
+    spectrum = np.abs(np.fft.rfft(d[:, 0]))
+    f = np.fft.rfftfreq(len(t), 0.005)
+    assert f[np.argmax(spectrum[1:]) + 1] == pytest.approx(0.25, abs=0.05)
+    pulse = tissue_motion("pulse", pulse_mm=0.2)
+    p = np.array([pulse.offset_stn_mm(x) for x in t])
+    assert np.linalg.norm(p, axis=1).max() == pytest.approx(0.2, abs=1e-3)
+    assert tissue_motion("none") is None
+    both = tissue_motion("all")
+    assert both.breathing_mm == 2.0 and both.pulse_mm == 0.2 and both.bend_mm > 0
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    ({"breathing_mm": -1.0}, "breathing_mm"), ({"pulse_hz": 0.0}, "pulse_hz"),
+    ({"breathing_dir": (0, 0, 0)}, "breathing_dir"), ({"bend_mm": float("nan")}, "bend_mm"),
+])
+def test_bad_motion_parameters_are_refused_by_name(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        TissueMotion(**kwargs)
+    with pytest.raises(ValueError, match="tissue motion"):
+        tissue_motion("sneeze")
+
+
+def test_a_tissue_point_keeps_its_place_on_the_moving_fold():
+    """Material points seen at pixels, moved by the model, projected back by the mirror's
+    reflection, are found again by ray tracing at every instant (1e-6 mm)."""
+    bench = _moving_bench()
+    rng = np.random.default_rng(4)
+    pts = [bench.tissue_point("left", uv) for uv in rng.uniform([200, 150], [440, 330],
+                                                               (12, 2))]
+    assert all(p is not None for p in pts)
+    rest_X = [bench.tissue_point_mm(p) for p in pts]
+    for t in (0.9, 2.9, 3.6):  # near the breathing peaks (0.25 Hz)
+        bench.rig.tissue.time_s = t
+        moved = 0.0
+        for st, X0 in zip(pts, rest_X, strict=True):
+            X = bench.tissue_point_mm(st)
+            moved = max(moved, float(np.linalg.norm(X - X0)))
+            for cam in ("left", "right"):
+                back = bench.tissue_point(cam, _project(bench, cam, X))
+                assert np.allclose(back, st, atol=1e-6), (t, cam, back, st)
+        assert moved > 0.3  # it did move
+
+
+def test_the_beam_hits_the_moving_surface():
+    bench = _moving_bench()
+    for t in (0.0, 1.1, 2.6):
+        bench.rig.tissue.time_s = t
+        X = bench.spot_mm()
+        st = bench.rig.tissue.texture_coords(X)[0]
+        assert np.allclose(bench.tissue_point_mm(st), X, atol=1e-4)
+
+
+def test_rendered_texture_map_matches_a_full_ray_trace():
+    """The per-frame map (traced every 16 px, interpolated) against every pixel traced."""
+    bench = _moving_bench()
+    r = bench.renderers["left"]
+    cam = bench.rig.cameras["left"]
+    u, v = np.meshgrid(np.arange(cam.width_px, dtype=float), np.arange(cam.height_px,
+                                                                        dtype=float))
+    for t in (0.4, 2.1):
+        bench.rig.tissue.time_s = t
+        mx, my = r.texture_map()
+        _, P, d2, _, inside = _mirror_rays(bench.rig, cam, u, v)
+        t2 = bench.rig.tissue.intersect(P, d2)
+        ok = inside & np.isfinite(t2)
+        ex, ey = _texture_maps(bench.rig.tissue, r._texture, P + np.nan_to_num(t2)[:, None] * d2)
+        err = np.hypot(mx.ravel()[ok] - ex[ok], my.ravel()[ok] - ey[ok])
+        assert ok.sum() > 150_000 and err.max() < 0.1  # texture px (25 px/mm): 0.004 mm
+
+
+def test_moving_surface_wraps_a_cap_as_well():
+    bench = SimulatedBench(surface="sphere", tissue_motion=tissue_motion("breathing"),
+                           camera_fps=100.0)
+    assert isinstance(bench.rig.tissue, MovingSurface)
+    st = bench.tissue_point("left", (320.0, 240.0))
+    bench.rig.tissue.time_s = 1.0
+    X = bench.tissue_point_mm(st)
+    # The bending's ray intersection is first order along the fold's axis: on a cap whose
+    # normal turns away from it, 1e-4 mm off (MovingSurface's docstring).
+    assert np.allclose(bench.tissue_point("left", _project(bench, "left", X)), st, atol=5e-4)
+
+
+# -- tracking ---------------------------------------------------------------------------------
+def test_an_anchor_follows_its_tissue_point_in_both_images():
+    bench = _moving_bench()
+    bench.laser_on = False
+    tracker = TissueTracker(("left", "right"))
+
+    def feed():
+        fr = bench.cameras.grab()
+        tracker.update({c: f.image for c, f in fr.items()}, {c: f.stamp_s for c, f in fr.items()},
+                       {})
+
+    feed()
+    st = bench.tissue_point("left", (330.0, 250.0))
+    X = bench.tissue_point_mm(st)
+    drawn = {c: _project(bench, c, X) for c in ("left", "right")}
+    anchor = tracker.anchor(drawn)
+    worst, moved = 0.0, 0.0
+    for _ in range(400):  # 4 s at 100 frames/s
+        for _ in range(5):
+            bench.advance(PERIOD_S)
+        feed()
+        X = bench.tissue_point_mm(st)
+        for c in ("left", "right"):
+            truth = _project(bench, c, X)
+            worst = max(worst, float(np.hypot(*(anchor.map(c, drawn[c]) - truth))))
+            moved = max(moved, float(np.hypot(*(truth - drawn[c]))))
+        assert anchor.ok, anchor.reason
+    assert moved > 30 and worst < 0.3, (moved, worst)
+
+
+def test_an_anchor_needs_texture_around_it():
+    bench = _moving_bench()
+    bench.laser_on = False
+    tracker = TissueTracker(("left",))
+    fr = bench.cameras.grab()
+    tracker.update({"left": fr["left"].image}, {"left": 0.0}, {})
+    from servo.tissue_tracking import AnchorError
+
+    with pytest.raises(AnchorError, match="too little tissue texture"):
+        tracker.anchor({"left": np.array([5.0, 5.0])})  # the endoscope's black housing
+
+
+def test_tracking_config_refuses_bad_values():
+    with pytest.raises(ValueError, match="radius_px"):
+        TrackingConfig(radius_px=-1.0)
+    with pytest.raises(ValueError, match="min_inliers"):
+        TrackingConfig(min_inliers=2)
+
+
+# -- the loop on moving tissue ----------------------------------------------------------------
+def _loop(bench, mode, *, tracking=True):
+    cal = bench.calibrate()
+    cams = LoopConfig(mode=mode).cameras
+    loop = ServoLoop(bench, calibration=cal, config=LoopConfig(mode=mode),
+                     tracking=TissueTracker(cams) if tracking else None)
+    loop.start()
+    loop.run(10)
+    return loop
+
+
+def _frame_time(loop) -> float:
+    return loop.last_grab["left"].stamp_s
+
+
+def _click(bench, loop, uv=(300.0, 260.0)):
+    """A click on the left image as last shown: the target pixels of the tissue point there
+    (material coordinates returned)."""
+    t = _frame_time(loop)
+    st = bench.tissue_point("left", uv, time_s=t)
+    X = bench.rig.tissue.material2world_mm(st, t)[0]
+    loop.set_target({c: _project(bench, c, X) for c in loop.config.cameras})
+    return st
+
+
+def _hold_errors_mm(bench, loop, st, seconds, *, skip_s=2.0):
+    out = []
+    for k in range(int(seconds / PERIOD_S)):
+        loop.step()
+        if k * PERIOD_S >= skip_s:
+            out.append(float(np.linalg.norm(bench.spot_mm() - bench.tissue_point_mm(st))))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("mode", ["stereo", "mono"])
+def test_a_clicked_target_stays_on_the_breathing_tissue(mode):
+    """Issue 13's goal: the beam on the clicked tissue point within 0.05 mm RMS, 0.15 mm
+    max (breathing 2 mm + pulsation 0.2 mm, cameras at 100 frames/s)."""
+    bench = _moving_bench()
+    loop = _loop(bench, mode)
+    st = _click(bench, loop)
+    e = _hold_errors_mm(bench, loop, st, 7.0)
+    rms = float(np.sqrt((e**2).mean()))
+    assert rms < 0.05 and e.max() < 0.15, (rms, e.max())
+    assert loop.interlock.conditions.anchored and loop.anchor_problem is None
+
+
+def test_without_tracking_the_beam_stays_on_the_pixel_and_the_tissue_moves_away():
+    bench = _moving_bench()
+    loop = _loop(bench, "stereo", tracking=False)
+    st = _click(bench, loop)
+    e = _hold_errors_mm(bench, loop, st, 5.0)
+    assert e.max() > 1.0  # the motion amplitude, not a tracking error
+
+
+def _armed_emitting(loop, bench, seconds):
+    """Arm, hold fire (heartbeats every 50 ms of loop time) for ``seconds``; laser states."""
+    states = []
+    for k in range(int(seconds / PERIOD_S)):
+        if k % 25 == 0:
+            loop.heartbeat(True)
+        states.append(loop.step().laser)
+    return states
+
+
+def test_covered_texture_stops_emission_until_the_target_is_placed_again():
+    bench = _moving_bench()
+    loop = _loop(bench, "stereo")
+    st = _click(bench, loop)
+    loop.run(int(1.5 / PERIOD_S))
+    loop.arm()
+    assert _armed_emitting(loop, bench, 0.5)[-1] == "emitting"
+    # An instrument covers the tissue around the target (not the spot and its detection
+    # window: a spot with steel right next to it is issue 10's, the detector's).
+    h, w = 480, 640
+    for c in ("left", "right"):
+        spot = loop.last_spots[c]
+        yy, xx = np.mgrid[0:h, 0:w]
+        r = np.hypot(xx - spot.u, yy - spot.v)
+        bench.covers[c] = (r > 25) & (r < 120)
+    states = _armed_emitting(loop, bench, 0.3)
+    assert states[-1] == "ready", states[-5:]
+    assert loop.interlock.conditions.unmet() == ["anchored"], loop.interlock.conditions
+    assert "tissue tracking lost" in loop.anchor_problem
+    assert not loop.faults  # not a fault: the aiming beam is still there
+    # Uncovered: found again, emission resumes; placed again: a fresh anchor.
+    bench.covers.clear()
+    assert _armed_emitting(loop, bench, 0.3)[-1] == "emitting"
+    st = _click(bench, loop)
+    states = _armed_emitting(loop, bench, 1.5)
+    assert states[-1] == "emitting" and loop.anchor_problem is None
+    e = float(np.linalg.norm(bench.spot_mm() - bench.tissue_point_mm(st)))
+    assert e < 0.15
+
+
+def test_a_zone_moves_with_the_tissue_and_no_emission_enters_it():
+    bench = _moving_bench()
+    loop = _loop(bench, "stereo")
+    drawn = np.array([[330.0, 240.0], [380.0, 240.0], [380.0, 290.0], [330.0, 290.0]])
+    zone_st = np.array([bench.tissue_point("left", p, time_s=_frame_time(loop))
+                        for p in drawn])
+    zone = loop.add_zone("left", drawn)
+    st = _click(bench, loop, (300.0, 265.0))  # 30 px left of the zone
+    loop.arm()
+    worst_px, emitted = 0.0, 0
+    import cv2
+
+    poly_st = zone_st.astype(np.float32).reshape(-1, 1, 2)
+    for k in range(int(6.0 / PERIOD_S)):
+        if k % 25 == 0:
+            loop.heartbeat(True)
+        tel = loop.step()
+        now = next(z for z in loop.zones if z.id == zone.id).polygon_px
+        # Where the zone was when the last frame was exposed (what the zone test of the
+        # spot seen in that frame is about).
+        t_frame = loop.last_grab["left"].stamp_s
+        truth = np.array([_project(bench, "left", X) for X in
+                          bench.rig.tissue.material2world_mm(zone_st, t_frame)])
+        worst_px = max(worst_px, float(np.abs(now - truth).max()))
+        if tel.laser == "emitting":
+            emitted += 1
+            spot_st = bench.rig.tissue.texture_coords(bench.spot_mm())[0]
+            assert cv2.pointPolygonTest(poly_st, tuple(map(float, spot_st)), False) < 0
+    assert emitted > 1000 and worst_px < 0.5, (emitted, worst_px)
+    # A target clicked inside the zone where it is now is refused.
+    inside = next(z for z in loop.zones if z.id == zone.id).polygon_px.mean(axis=0)
+    from servo.safety import SafetyError
+
+    with pytest.raises(SafetyError, match="no-fire zone"):
+        loop.set_target({"left": inside, "right": inside - [2.5, 0.0]})
+    assert np.linalg.norm(bench.spot_mm() - bench.tissue_point_mm(st)) < 0.15
+
+
+def test_a_path_drawn_on_moving_tissue_is_followed_on_the_tissue():
+    """Cross-track error relative to the tissue (issue 13's goal: < 0.1 mm mean)."""
+    bench = _moving_bench()
+    loop = _loop(bench, "mono")
+    _click(bench, loop, (260.0, 250.0))
+    loop.run(int(1.0 / PERIOD_S))  # there, on the tissue: the path starts from the spot
+    start = np.asarray(loop.last_spots["left"].u), np.asarray(loop.last_spots["left"].v)
+    drawn = np.column_stack([np.linspace(0, 100, 41), 12 * np.sin(np.linspace(0, 3, 41))])
+    drawn += np.array(start, float).ravel()
+    path_st = np.array([bench.tissue_point("left", p, time_s=_frame_time(loop))
+                        for p in drawn])
+    loop.clear_goals()
+    loop.add_goal(PathGoal({"left": drawn}, speed_px_s=100.0))
+    goal = loop.goal
+    from servo.goals import distance_to_polyline_px
+
+    cross = []
+    while not goal.finished(loop.t_s - loop._goal_t0):
+        assert loop.step().state == "servoing"
+        spot_st = bench.rig.tissue.texture_coords(bench.spot_mm())[0]
+        cross.append(distance_to_polyline_px(path_st, spot_st))
+    cross = np.array(cross[50:])  # from 0.1 s on: the start's transient
+    assert len(cross) > 400 and cross.mean() < 0.1, (len(cross), cross.mean(), cross.max())
