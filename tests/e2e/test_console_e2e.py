@@ -652,7 +652,7 @@ def test_arm_hold_to_fire_release_disarm(page, server: ConsoleServer, artifacts_
     assert st["fire_conditions"] == {"armed": True, "presence": False, "tracked": True,
                                      "on_target": True, "outside_zones": True,
                                      "no_fault": True, "calibrated": True,
-                                     "under_fluence_limit": True}, \
+                                     "under_fluence_limit": True, "anchored": True}, \
         st["fire_conditions"]
     page.wait_for_function(
         """() => { const t = document.getElementById('laser-indicator').innerText;
