@@ -331,9 +331,12 @@ class Console:
                                     self.health.message, t_s=tel.t_s)
         lost = self.loop.anchor_problem
         if lost != self._seen_anchor_lost:
+            if lost is None:
+                self._warn("tissue tracking found again")
+            if self.recorder is not None:
+                self.recorder.event("tracking", "lost" if lost else "found", lost or "",
+                                    t_s=tel.t_s)
             self._seen_anchor_lost = lost
-            self._warn(lost + ": the laser cannot emit; click the target again"
-                       if lost else "tissue tracking found again")
         if tel.event == "spot_lost":
             self._warn("spot lost: mirror held")
         elif tel.event == "heartbeat_lost":
@@ -539,6 +542,9 @@ class Console:
             out.insert(0, "spot lost: mirror held")
         if not self.health.ok:  # stays shown while it lasts
             out.insert(0, self.calibration_hint())
+        lost = self.loop.anchor_problem
+        if lost is not None:  # as long as it lasts
+            out.insert(0, f"{lost}: the laser cannot emit; place it again")
         problem = self.recording_problem()
         if problem is not None:
             out.insert(0, problem + ": laser cannot be armed")

@@ -137,7 +137,7 @@ class ImageTracker:
         self.vel = np.zeros((0, 2), np.float32)  # (N, 2) px/s, between their last two frames
         self.good = np.zeros(0, bool)  # tracked in the last frame
         self._seen_s = np.zeros(0)  # when each was last tracked
-        self.last: np.ndarray | None = None  # the last frame (grey)
+        self.last: np.ndarray | None = None  # the last frame (grey or BGR, as given)
         self.t_s: float | None = None
         self.frames = 0
 
@@ -174,17 +174,20 @@ class ImageTracker:
         self.t_s = float(t_s)
         self.frames = 0
 
-    def update(self, grey: np.ndarray, t_s: float, *, spot_px: np.ndarray | None = None,
+    def update(self, image: np.ndarray, t_s: float, *, spot_px: np.ndarray | None = None,
                active: np.ndarray | None = None) -> None:
-        """Follow the features ``active`` (indices; default all) into ``grey`` (the frame
-        exposed at ``t_s``); the others are marked not tracked in this frame."""
+        """Follow the features ``active`` (indices; default all) into ``image`` (grey or
+        BGR uint8, the frame exposed at ``t_s``; only the part around them is converted);
+        the others are marked not tracked in this frame."""
         if not self.started:
             raise RuntimeError("ImageTracker.update before start")
-        if grey.shape != self.reference.shape:
-            raise ValueError(f"frame is {grey.shape}, the reference {self.reference.shape}")
+        if image.shape[:2] != self.reference.shape:
+            raise ValueError(f"frame is {image.shape[:2]}, the reference "
+                             f"{self.reference.shape}")
         idx = np.arange(len(self.ref_pts)) if active is None else np.asarray(active, int)
         self.good = np.zeros(len(self.ref_pts), bool)
-        self.last = grey.copy()
+        self.last = image.copy()
+        grey = image
         if len(idx):
             dt = t_s - self._seen_s[idx]
             guess = self.pts[idx] + self.vel[idx] * np.clip(dt, 0.0, 0.05)[:, None]
@@ -233,10 +236,10 @@ class ImageTracker:
     def _track(self, grey: np.ndarray, idx: np.ndarray, guess: np.ndarray, t_s: float,
                spot_px, *, levels: int, margin_px: int | None) -> None:
         c = self.config
-        h, w = grey.shape
+        h, w = grey.shape[:2]
         ref_pts = self.ref_pts[idx]
         if margin_px is None:
-            r0, cur, o = self.reference, band_pass(grey), np.zeros(2)
+            r0, cur, o = self.reference, band_pass(to_grey(grey)), np.zeros(2)
         else:
             # One crop of both images (LK wants equal sizes) around the features in the
             # reference and where they are expected now: the window, the search margin,
@@ -245,7 +248,7 @@ class ImageTracker:
             raw, o = _crop(grey, np.vstack([ref_pts, guess]), pad)
             x0, y0 = int(o[0]), int(o[1])
             r0 = self.reference[y0:y0 + raw.shape[0], x0:x0 + raw.shape[1]]
-            cur = band_pass(raw)
+            cur = band_pass(to_grey(raw))
         lk = self._lk(levels)
         p0 = (ref_pts - o).reshape(-1, 1, 2).astype(np.float32)
         g0 = (guess - o).reshape(-1, 1, 2).astype(np.float32)
@@ -433,14 +436,13 @@ class TissueTracker:
         t0 = _time.perf_counter()
         anchors = list(self._anchors)
         for c, tr in self.trackers.items():
-            grey = to_grey(images[c])
             spot = spots_px.get(c)
             if not tr.started:
-                tr.start(grey, t_s[c], spot_px=spot)
+                tr.start(to_grey(images[c]), t_s[c], spot_px=spot)
                 continue
             used = [a._parts[c].features for a in anchors if c in a._parts]
             active = np.unique(np.concatenate(used)) if used else np.zeros(0, int)
-            tr.update(grey, t_s[c], spot_px=spot, active=active)
+            tr.update(images[c], t_s[c], spot_px=spot, active=active)
         self._spots = dict(spots_px)
         for a in anchors:
             self._refit(a)

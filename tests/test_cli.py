@@ -124,3 +124,41 @@ def test_console_recording_and_dose_options_are_parsed():
             args.max_fluence_j_cm2) == (3, 4.0, 0.3, 250.0)
     args = parse_args(["--period-ms", "1", "--loop-process", "--loop-watchdog-ms", "50"])
     assert (args.period_ms, args.loop_process, args.loop_watchdog_ms) == (1.0, True, 50.0)
+
+
+def test_motion_benchmark_prints_json():
+    r = _run(["tools.motion_benchmark", "--quick"], timeout=600)
+    assert r.returncode == 0, r.stderr
+    b = loads_strict(r.stdout)
+    held = b["target"]["stereo"]
+    assert held["tracked"]["rms_mm"] < 0.05 and held["tracked"]["max_mm"] < 0.15
+    assert held["untracked"]["max_mm"] > 1.0  # the motion itself
+    assert b["path"]["stereo"]["mean_mm"] < 0.1
+    assert b["zones"]["emitting_periods"] > 0 and b["zones"]["emissions_inside_zone"] == 0
+    assert b["tracking_ms"]["n"] > 100
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--tissue-motion", "breathing", "--bench", "benches/sim.toml"], "--tissue-motion"),
+    (["--breathing-mm", "-1"], "--breathing-mm"),
+    (["--pulse-mm", "11"], "--pulse-mm"),
+    (["--tissue-motion", "sneeze"], "--tissue-motion"),
+    (["--tissue-tracking", "maybe"], "--tissue-tracking"),
+])
+def test_console_refuses_bad_tissue_motion_options(argv, words, capsys):
+    from app.__main__ import parse_args
+
+    with pytest.raises(SystemExit) as exc:
+        parse_args(argv)
+    assert exc.value.code == 2 and words in capsys.readouterr().err
+
+
+def test_simulate_on_moving_tissue_reports_the_error_on_the_tissue(tmp_path):
+    r = _run(["servo.simulate", "--tissue-motion", "all", "--duration", "3", "--out",
+              str(tmp_path), "--json"])
+    assert r.returncode == 0, r.stderr
+    t = loads_strict(r.stdout)["tissue"]
+    assert t["tracking"] and t["target_error_max_mm"] < 0.15
+    r = _run(["servo.simulate", "--tissue-motion", "all", "--no-render", "--out",
+              str(tmp_path)])
+    assert r.returncode == 2 and "rendered images" in r.stderr

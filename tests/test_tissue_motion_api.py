@@ -1,0 +1,109 @@
+"""Moving tissue through the API (issue 13): the console on a breathing simulated bench,
+tissue tracking on by default; the ground truth in ``GET /api/state`` (TestClient, real
+background loop)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.api import create_app
+from app.runtime import Console, ConsoleOptions
+from servo.assemble import sim_bench
+
+TOKEN = "test-token-123"
+H = {"Authorization": f"Bearer {TOKEN}", "X-Client-Id": "tester"}
+
+
+@pytest.fixture(scope="module")
+def console():
+    con = Console(ConsoleOptions(mode="stereo"), bench=sim_bench(tissue_motion="all"))
+    con.start()
+    yield con
+    con.stop()
+
+
+@pytest.fixture(scope="module")
+def client(console):
+    with TestClient(create_app(console, token=TOKEN, allowed_hosts=["testserver"])) as c:
+        yield c
+
+
+def _state(client):
+    r = client.get("/api/state", headers=H)
+    assert r.status_code == 200
+    return r.json()
+
+
+def _wait(client, pred, timeout_s=20.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        s = _state(client)
+        if pred(s):
+            return s
+        time.sleep(0.05)
+    raise AssertionError(f"condition not met in {timeout_s} s; last state {s}")
+
+
+def test_state_says_tracking_is_on_and_gives_the_truth(client):
+    s = _state(client)
+    assert s["tissue_tracking"] is True and s["fire_conditions"]["anchored"] is True
+    assert s["truth"]["target_mm"] is None and len(s["truth"]["spot_mm"]) == 3
+
+
+def test_a_clicked_target_stays_on_the_tissue_through_the_api(client):
+    r = client.post("/api/target", json={"camera": "left", "u": 300.0, "v": 260.0}, headers=H)
+    assert r.status_code == 200, r.text
+    _wait(client, lambda s: s["servo"] == "converged")
+    err, lefts = [], []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 4.0:
+        s = _state(client)
+        tr = s["truth"]
+        err.append(float(np.linalg.norm(np.subtract(tr["target_mm"], tr["spot_mm"]))))
+        lefts.append((s["targets"]["left"]["u"], s["targets"]["left"]["v"]))
+        time.sleep(0.03)
+    assert max(err) < 0.15, max(err)
+    assert s["anchors"] and s["anchors"][0]["ok"] and s["anchors"][0]["label"] == "target"
+    # The desired spot moved with the tissue (bench time runs with the loop's steps).
+    assert np.ptp(np.array(lefts), axis=0).max() > 2.0
+
+
+def test_a_zone_moves_with_the_tissue_through_the_api(client):
+    poly = [[350, 230], [400, 230], [400, 280], [350, 280]]
+    r = client.post("/api/zones", json={"camera": "left", "points": poly}, headers=H)
+    assert r.status_code == 200, r.text
+    seen = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 3.0:
+        seen.append(np.array(_state(client)["zones"][0]["points"]))
+        time.sleep(0.05)
+    assert max(float(np.abs(p - seen[0]).max()) for p in seen) > 2.0
+    assert client.delete("/api/zones", headers=H).status_code == 200
+
+
+def test_a_lost_anchor_is_shown_until_it_is_found_or_placed_again(client, console):
+    r = client.post("/api/target", json={"camera": "left", "u": 310.0, "v": 250.0}, headers=H)
+    assert r.status_code == 200, r.text
+    s = _wait(client, lambda s: s["servo"] == "converged")
+    sim = console.opened.sim
+    yy, xx = np.mgrid[0:480, 0:640]
+    for c in ("left", "right"):
+        p = s["spots"][c]
+        r = np.hypot(xx - p["u"], yy - p["v"])
+        sim.covers[c] = (r > 25) & (r < 120)  # an instrument over the tissue around it
+    try:
+        s = _wait(client, lambda s: not s["fire_conditions"]["anchored"])
+        assert not s["anchors"][0]["ok"] and "tissue tracking lost" in s["anchors"][0]["reason"]
+        assert any("tissue tracking lost" in w and "place it again" in w
+                   for w in s["warnings"]), s["warnings"]
+        time.sleep(5.5)  # longer than a passing warning lasts: still shown
+        s = _state(client)
+        assert any("tissue tracking lost" in w for w in s["warnings"]), s["warnings"]
+    finally:
+        sim.covers.clear()
+    s = _wait(client, lambda s: s["fire_conditions"]["anchored"])
+    assert not any("tissue tracking lost" in w for w in s["warnings"])
