@@ -42,7 +42,7 @@ from servo.assemble import OpenedBench, sim_bench
 from servo.calhealth import CalibrationHealth
 from servo.calibration import Calibration
 from servo.dose import DoseTracker, SpotModel, fluence_overlay_rgba, save_fluence
-from servo.goals import Goal, LeadGoal, PointGoal
+from servo.goals import Goal, LeadGoal, PathGoal, PointGoal
 from servo.imagestore import ImageRecorder
 from servo.loop import LoopConfig, ServoLoop, Telemetry
 from servo.planning import PlanningError, PlanningOptions, TargetPlanner
@@ -513,7 +513,18 @@ class Console:
                 "fire_conditions": loop.interlock.conditions.to_json(),
                 "zones": loop.zones.to_json(), "cameras": self.camera_health(),
                 "calibration_health": self.calibration_health(),
-                "dose": self.dose_summary()}
+                "dose": self.dose_summary(), "moving_path": self.moving_path()}
+
+    def moving_path(self) -> dict | None:
+        """The path being followed (or next, after the move to its start) where the tissue
+        has carried it (per camera, pixels to 0.1 px), when it is anchored to moving
+        tissue; None otherwise (the page then draws the path as planned)."""
+        for goal in self.loop.goals():
+            holder = goal.inner if isinstance(goal, LeadGoal) else goal
+            if isinstance(holder, AnchoredGoal) and isinstance(holder.inner, PathGoal):
+                now = holder.map_pixels(holder.inner.paths)
+                return {c: np.round(p, 1).tolist() for c, p in now.items()}
+        return None
 
     def heartbeat_summary(self, since_s: float | None = None) -> dict:
         """Gaps between the heartbeats that reached the console (``GET /api/presence``)."""

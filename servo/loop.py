@@ -417,6 +417,10 @@ class ServoLoop:
     def goal(self) -> Goal | None:
         return self._goal
 
+    def goals(self) -> list[Goal]:
+        """The current goal, then the queued ones (a copy)."""
+        return ([self._goal] if self._goal is not None else []) + list(self._goals)
+
     def _start_goal(self, goal: Goal) -> None:
         self._goal = goal
         self._goal_t0 = self.t_s
@@ -544,8 +548,7 @@ class ServoLoop:
 
     def anchors(self) -> list[Anchor]:
         """The anchors in use: the current and queued goals', the zones'."""
-        out = [a for g in ([self._goal] if self._goal is not None else []) + list(self._goals)
-               if (a := _anchor_of(g)) is not None]
+        out = [a for g in self.goals() if (a := _anchor_of(g)) is not None]
         return out + [a for a, _ in self._zone_anchors.values()]
 
     # -- the loop ---------------------------------------------------------------------------

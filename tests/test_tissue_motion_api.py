@@ -107,3 +107,19 @@ def test_a_lost_anchor_is_shown_until_it_is_found_or_placed_again(client, consol
         sim.covers.clear()
     s = _wait(client, lambda s: s["fire_conditions"]["anchored"])
     assert not any("tissue tracking lost" in w for w in s["warnings"])
+
+
+def test_a_followed_path_is_shown_where_the_tissue_carried_it(client, console):
+    assert console.live_status()["moving_path"] is None  # no path: the page draws none
+    pts = [[260.0 + 4 * k, 250.0 + 10 * np.sin(k / 6)] for k in range(40)]
+    r = client.post("/api/path", json={"camera": "left", "points": pts, "speed_px_s": 40.0},
+                    headers=H)
+    assert r.status_code == 200, r.text
+    first = console.live_status()["moving_path"]
+    assert set(first) == {"left", "right"} and len(first["left"]) >= 2
+    time.sleep(0.6)
+    later = console.live_status()["moving_path"]
+    assert later is not None
+    moved = np.abs(np.array(later["left"]) - np.array(first["left"])).max()
+    assert moved > 0.5, moved
+    client.post("/api/clear", headers=H)

@@ -167,10 +167,10 @@ export function drawPane(cam) {
   if (t && t.zones) for (const z of t.zones) if (z.camera === cam) drawZone(ctx, z);
   drawZoneDraft(ctx, cam);
 
-  // Path being followed, preview, drafts.
-  if (S.active && S.active.paths && S.active.paths[cam]) {
-    strokePolyline(ctx, S.active.paths[cam], COLORS.path, 2.5);
-  }
+  // Path being followed (where the tissue has carried it, when it is anchored to moving
+  // tissue), preview, drafts.
+  const followed = (t && t.moving_path) || (S.active && S.active.paths);
+  if (followed && followed[cam]) strokePolyline(ctx, followed[cam], COLORS.path, 2.5);
   if (S.preview && S.preview.result.paths[cam]) {
     const pts = S.preview.result.paths[cam];
     strokePolyline(ctx, pts, COLORS.preview, 2.5, [10, 6]);
