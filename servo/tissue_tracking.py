@@ -191,8 +191,10 @@ class ImageTracker:
         if len(idx):
             dt = t_s - self._seen_s[idx]
             guess = self.pts[idx] + self.vel[idx] * np.clip(dt, 0.0, 0.05)[:, None]
+            # Predicted from each feature's last velocity (well under a pixel off at 100
+            # frames/s): no pyramid; one that slips is searched again with it (recover).
             self._track(grey, idx, guess.astype(np.float32), t_s, spot_px,
-                        levels=1, margin_px=12)
+                        levels=0, margin_px=12)
         self.t_s, self.frames = float(t_s), self.frames + 1
 
     def recover(self, idx: np.ndarray, *, spot_px: np.ndarray | None = None) -> None:
