@@ -363,7 +363,7 @@ class Console:
                 "fire_conditions": loop.interlock.conditions.to_json(),
                 "faults": faults if faults is not None else [f.to_json() for f in loop.faults],
                 "anchors": [a.to_json() for a in loop.anchors()],
-                "truth": self._truth_json()}
+                "truth": self._truth_inputs()}
 
     def _record(self, tel: Telemetry) -> None:
         """Telemetry to the recorder (queued), and the laser/fault transitions as events."""
@@ -608,7 +608,7 @@ class Console:
                 "session": self.recorder.session_id, "dropped": self.recorder.dropped,
                 "images": None if self.images is None else self.images.status(),
                 "problem": self.recording_problem()},
-            **({"truth": snap["truth"]} if self.opened.sim is not None
+            **({"truth": self._truth_json(snap["truth"])} if self.opened.sim is not None
                and self.opened.bench is self.opened.sim else {}),
         }
 
@@ -831,16 +831,29 @@ class Console:
             if st is not None:
                 self._truth_st[id(goal)] = st
 
-    def _truth_json(self) -> dict | None:
-        """``{target_mm, spot_mm}`` (world frame, mm) on the simulated bench, else None."""
+    def _truth_inputs(self) -> tuple | None:
+        """In the loop thread, per step: what the ground truth of this instant depends on
+        (the mirror's angles, the bench's time, the goal's clicked tissue point); the
+        tracing itself is left to whoever reads the state (:meth:`_truth_json`)."""
         sim = self.opened.sim
         if sim is None or self.opened.bench is not sim:
             return None
         goal = self.loop.goal
         st = None if goal is None else self._truth_st.get(id(goal))
-        spot = sim.spot_mm() if sim.laser_on else None
-        return {"target_mm": None if st is None else sim.tissue_point_mm(st).tolist(),
-                "spot_mm": None if spot is None else spot.tolist()}
+        return sim.driver.angles_rad.copy(), sim.time_s, st, sim.laser_on
+
+    def _truth_json(self, inputs: tuple | None) -> dict | None:
+        """``{target_mm, spot_mm}`` (world frame, mm) on the simulated bench, else None: the
+        beam traced at the snapshot's angles on the tissue at the snapshot's time."""
+        if inputs is None:
+            return None
+        angles, t_s, st, beam_on = inputs
+        sim = self.opened.sim
+        rig = sim.rig_at(t_s)
+        trace = rig.trace_beam(rig.steering.beam_direction(angles))
+        spot = trace.spot_mm if beam_on and trace.outcome == "hit" else None
+        return {"target_mm": None if st is None else sim.tissue_point_mm(st, time_s=t_s).tolist(),
+                "spot_mm": None if spot is None else np.asarray(spot, float).tolist()}
 
     def set_targets(self, camera: str, points: Sequence[Sequence[float]]) -> dict:
         """Targets visited in order (each when the one before is reached); all-or-nothing."""

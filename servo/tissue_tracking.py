@@ -4,33 +4,31 @@ The paper servos to fixed pixels (Section 3); the vocal folds move with breathin
 heartbeat, so a pixel clicked on the tissue is soon somewhere else. Here each camera's
 tissue is tracked by its texture, and whatever the surgeon drew is *anchored* to it:
 
-- :class:`ImageTracker` (one camera): corner features of the tissue, chosen in a
-  *reference* image, are followed in every new frame by pyramidal Lucas-Kanade
-  (``cv2.calcOpticalFlowPyrLK``) **from the reference image**, not from the previous frame,
-  so that their positions do not drift over a long session; each is checked
-  forward-backward, and the ones near the laser spot are left out (the spot would drag
-  them);
 - :class:`Anchor`: points drawn at some moment (a target, a path, a zone) in each camera;
-  the features around them (within ``radius_px``) give a local affine map
-  ``A_t`` (reference -> now, ``cv2.estimateAffine2D`` with RANSAC), so the drawn points
-  now are ``A_t A_0^-1 p`` (``A_0``: the map when they were drawn), and their velocity
-  ``dA/dt A_0^-1 p`` is fed forward to the control law (:mod:`servo.goals`);
+- :class:`ImageTracker` (one anchor, one camera): corner features of the tissue around the
+  drawn points, chosen in the frame they were drawn on (its *reference*), are followed in
+  every new frame by Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``) **from the reference**,
+  not from the previous frame, so that their positions do not drift over a long session;
+  each is checked forward-backward, and the ones near the laser spot are left out (the
+  spot would drag them);
+- their local affine map ``A_t`` (drawn -> now, ``cv2.estimateAffine2D`` with RANSAC)
+  carries the drawn points, ``A_t p``, and their velocity ``dA/dt p`` is fed forward to the
+  control law (:mod:`servo.goals`);
 - an anchor is *lost* when too few features around it track, or they disagree with one
   affine map (an instrument over the tissue, smoke, a reflection): the loop then does not
   emit (:class:`servo.safety.FireConditions` ``anchored``) until it is found again or
   drawn again;
 - :class:`AnchoredGoal`: any goal (:mod:`servo.goals`) whose pixels move with an anchor.
 
-Everything is pure NumPy/OpenCV, in the caller's thread; :class:`TissueTracker` holds one
-:class:`ImageTracker` per camera and updates every live anchor on each new frame pair.
+Everything is pure NumPy/OpenCV, in the caller's thread; :class:`TissueTracker` keeps the
+last frames, makes anchors on them and follows the anchors in use into each new frame set.
 """
 
 from __future__ import annotations
 
 import math
-import weakref
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -47,7 +45,8 @@ class AnchorError(Exception):
 class TrackingConfig:
     """Settings of the texture tracking (pixels of a 640x480 image, about 20 px/mm).
 
-    max_features : corners chosen in the reference image (``cv2.goodFeaturesToTrack``).
+    max_features : corners chosen per anchor and camera in the frame it was drawn on
+        (``cv2.goodFeaturesToTrack``), within ``radius_px`` of what was drawn.
     min_distance_px : least distance between two of them.
     win_px, levels : the Lucas-Kanade window and pyramid levels (up to 2**levels * win / 2
         px of motion between the reference and a frame is found: about 80 px, 4 mm).
@@ -60,7 +59,7 @@ class TrackingConfig:
     min_grey : darker pixels are not tissue (the endoscope's housing, beyond the fold).
     """
 
-    max_features: int = 1200
+    max_features: int = 80
     quality: float = 0.01
     min_distance_px: float = 6.0
     win_px: int = 21
@@ -121,136 +120,91 @@ def _affine_inverse(A: np.ndarray) -> np.ndarray:
 
 
 class ImageTracker:
-    """Texture features of one camera's tissue, followed from a reference image.
+    """The texture around points drawn on one camera's image, followed from the frame they
+    were drawn on (its *reference*).
 
-    Positions are pixels (OpenCV convention). :meth:`start` picks the reference; then
-    :meth:`update` with every new frame. Only the features near live anchors are followed
-    in every frame (in a crop around them: about 0.3 ms); :meth:`track_all` brings the
-    others up to date when a new anchor needs them.
+    Positions are pixels (OpenCV convention). Made with the reference frame, the drawn
+    points and where the spot was; then :meth:`update` with every new frame. The features
+    are followed from the reference (no drift), predicted from their last velocity, in a
+    crop around them (about 0.3 ms); those that slip are searched again with the full
+    pyramid (:meth:`recover`).
     """
 
-    def __init__(self, config: TrackingConfig | None = None) -> None:
-        self.config = config or TrackingConfig()
-        self.reference: np.ndarray | None = None  # band-passed (band_pass)
-        self.ref_pts = np.zeros((0, 2), np.float32)  # (N, 2) in the reference image
-        self.pts = np.zeros((0, 2), np.float32)  # (N, 2) now (last good estimate)
-        self.vel = np.zeros((0, 2), np.float32)  # (N, 2) px/s, between their last two frames
-        self.good = np.zeros(0, bool)  # tracked in the last frame
-        self._seen_s = np.zeros(0)  # when each was last tracked
-        self.last: np.ndarray | None = None  # the last frame (grey or BGR, as given)
-        self.t_s: float | None = None
-        self.frames = 0
-
-    @property
-    def started(self) -> bool:
-        return self.reference is not None
+    def __init__(self, grey: np.ndarray, points_px: np.ndarray, t_s: float, *,
+                 spot_px: np.ndarray | None = None, config: TrackingConfig | None = None,
+                 reference: np.ndarray | None = None) -> None:
+        self.config = c = config or TrackingConfig()
+        pts = np.asarray(points_px, np.float32).reshape(-1, 2)
+        self.reference = band_pass(grey) if reference is None else reference
+        mask = cv2.inRange(grey, c.min_grey, 255)
+        # A window's half-width away from the dark edge (the housing does not move).
+        mask = cv2.erode(mask, np.ones((c.win_px, c.win_px), np.uint8))
+        if spot_px is not None:
+            cv2.circle(mask, (int(round(spot_px[0])), int(round(spot_px[1]))),
+                       int(math.ceil(c.spot_mask_px)), 0, -1)
+        region = np.zeros_like(mask)
+        if len(pts) == 1:
+            cv2.circle(region, tuple(int(round(x)) for x in pts[0]), int(c.radius_px), 255, -1)
+        else:
+            cv2.polylines(region, [np.round(pts).astype(np.int32).reshape(-1, 1, 2)], False,
+                          255, int(2 * c.radius_px))
+        corners = cv2.goodFeaturesToTrack(self.reference, c.max_features, c.quality,
+                                          c.min_distance_px, mask=cv2.bitwise_and(mask, region),
+                                          blockSize=7)
+        f = np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2)
+        self.ref_pts = f.astype(np.float32)  # (N, 2) in the reference image
+        self.pts = self.ref_pts.copy()  # (N, 2) now (last good estimate)
+        self.vel = np.zeros_like(self.pts)  # (N, 2) px/s, between their last two frames
+        self.good = np.ones(len(f), bool)  # tracked in the last frame
+        self._seen_s = np.full(len(f), float(t_s))
+        self.last = grey
+        self.t_s = float(t_s)
 
     def _lk(self, levels: int):
         c = self.config
         return dict(winSize=(c.win_px, c.win_px), maxLevel=levels,
                     criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.01))
 
-    def start(self, grey: np.ndarray, t_s: float, *, spot_px: np.ndarray | None = None
-              ) -> None:
-        """Take ``grey`` (H, W) uint8 as the reference image and choose its features."""
-        c = self.config
-        mask = cv2.inRange(grey, c.min_grey, 255)
-        # Keep a window's half-width away from the dark edge (the housing is static).
-        mask = cv2.erode(mask, np.ones((c.win_px, c.win_px), np.uint8))
-        if spot_px is not None:
-            cv2.circle(mask, (int(round(spot_px[0])), int(round(spot_px[1]))),
-                       int(math.ceil(c.spot_mask_px)), 0, -1)
-        ref = band_pass(grey)
-        corners = cv2.goodFeaturesToTrack(ref, c.max_features, c.quality, c.min_distance_px,
-                                          mask=mask, blockSize=7)
-        pts = np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2)
-        self.reference = ref
-        self.ref_pts = pts.astype(np.float32)
-        self.pts = self.ref_pts.copy()
-        self.vel = np.zeros_like(self.pts)
-        self.good = np.ones(len(pts), bool)
-        self._seen_s = np.full(len(pts), float(t_s))
-        self.last = grey.copy()
-        self.t_s = float(t_s)
-        self.frames = 0
-
-    def update(self, image: np.ndarray, t_s: float, *, spot_px: np.ndarray | None = None,
-               active: np.ndarray | None = None) -> None:
-        """Follow the features ``active`` (indices; default all) into ``image`` (grey or
-        BGR uint8, the frame exposed at ``t_s``; only the part around them is converted);
-        the others are marked not tracked in this frame."""
-        if not self.started:
-            raise RuntimeError("ImageTracker.update before start")
+    def update(self, image: np.ndarray, t_s: float, *, spot_px: np.ndarray | None = None
+               ) -> None:
+        """Follow the features into ``image`` (grey or BGR uint8, the frame exposed at
+        ``t_s``; only the part around them is converted)."""
         if image.shape[:2] != self.reference.shape:
             raise ValueError(f"frame is {image.shape[:2]}, the reference "
                              f"{self.reference.shape}")
-        idx = np.arange(len(self.ref_pts)) if active is None else np.asarray(active, int)
         self.good = np.zeros(len(self.ref_pts), bool)
-        self.last = image.copy()
-        grey = image
-        if len(idx):
-            dt = t_s - self._seen_s[idx]
-            guess = self.pts[idx] + self.vel[idx] * np.clip(dt, 0.0, 0.05)[:, None]
+        self.last = image
+        if len(self.ref_pts):
+            dt = t_s - self._seen_s
+            guess = self.pts + self.vel * np.clip(dt, 0.0, 0.05)[:, None]
             # Predicted from each feature's last velocity (well under a pixel off at 100
             # frames/s): no pyramid; one that slips is searched again with it (recover).
-            self._track(grey, idx, guess.astype(np.float32), t_s, spot_px,
-                        levels=0, margin_px=12)
-        self.t_s, self.frames = float(t_s), self.frames + 1
+            self._track(image, np.arange(len(self.ref_pts)), guess.astype(np.float32), t_s,
+                        spot_px, levels=0, margin_px=12)
+        self.t_s = float(t_s)
 
-    def recover(self, idx: np.ndarray, *, spot_px: np.ndarray | None = None) -> None:
-        """Search again, in the last frame, for features ``idx`` that were not tracked in it
-        (the full pyramid, up to about 80 px from where they were last seen): after they
-        were hidden for a while, or the tissue moved faster than predicted."""
-        if not self.started or self.t_s is None:
-            return
-        stale = np.asarray(idx, int)
-        stale = stale[~self.good[stale]]
+    def recover(self, *, spot_px: np.ndarray | None = None) -> None:
+        """Search again, in the last frame, for the features not tracked in it (the full
+        pyramid, up to about 80 px from where they were last seen): after they were hidden
+        for a while, or the tissue moved faster than predicted."""
+        stale = np.flatnonzero(~self.good)
         if len(stale):
             self._track(self.last, stale, self.pts[stale], self.t_s, spot_px,
                         levels=self.config.levels, margin_px=90)
 
-    def track_all(self, *, spot_px: np.ndarray | None = None) -> None:
-        """Bring every feature up to date in the last frame. Features not followed for a
-        while may be far from where they were: a sparse sample is searched with the full
-        pyramid first, and the affine map of the whole view it gives predicts the rest."""
-        if not self.started or self.t_s is None or not len(self.ref_pts):
-            return
-        stale = np.flatnonzero(~self.good)
-        if not len(stale):
-            return
-        sample = stale[:: max(1, len(stale) // 60)]
-        self._track(self.last, sample, self.pts[sample], self.t_s, spot_px,
-                    levels=self.config.levels, margin_px=None)
-        ok = np.flatnonzero(self.good)
-        rest = np.flatnonzero(~self.good)
-        if len(ok) >= 6 and len(rest):
-            A, _ = cv2.estimateAffine2D(self.ref_pts[ok], self.pts[ok], method=cv2.RANSAC,
-                                        ransacReprojThreshold=2.0)
-            if A is not None:
-                guess = _affine_apply(A, self.ref_pts[rest]).astype(np.float32)
-                self._track(self.last, rest, guess, self.t_s, spot_px, levels=1,
-                            margin_px=None)
-                rest = np.flatnonzero(~self.good)
-        if len(rest):
-            self._track(self.last, rest, self.pts[rest], self.t_s, spot_px,
-                        levels=self.config.levels, margin_px=None)
-
-    def _track(self, grey: np.ndarray, idx: np.ndarray, guess: np.ndarray, t_s: float,
-               spot_px, *, levels: int, margin_px: int | None) -> None:
+    def _track(self, image: np.ndarray, idx: np.ndarray, guess: np.ndarray, t_s: float,
+               spot_px, *, levels: int, margin_px: int) -> None:
         c = self.config
-        h, w = grey.shape[:2]
+        h, w = image.shape[:2]
         ref_pts = self.ref_pts[idx]
-        if margin_px is None:
-            r0, cur, o = self.reference, band_pass(to_grey(grey)), np.zeros(2)
-        else:
-            # One crop of both images (LK wants equal sizes) around the features in the
-            # reference and where they are expected now: the window, the search margin,
-            # and 9 px more for the band-pass, cut off after it.
-            pad = c.win_px // 2 + 2 + margin_px + 9
-            raw, o = _crop(grey, np.vstack([ref_pts, guess]), pad)
-            x0, y0 = int(o[0]), int(o[1])
-            r0 = self.reference[y0:y0 + raw.shape[0], x0:x0 + raw.shape[1]]
-            cur = band_pass(to_grey(raw))
+        # One crop of both images (LK wants equal sizes) around the features in the
+        # reference and where they are expected now: the window, the search margin, and
+        # 9 px more for the band-pass's reach.
+        pad = c.win_px // 2 + 2 + margin_px + 9
+        raw, o = _crop(image, np.vstack([ref_pts, guess]), pad)
+        x0, y0 = int(o[0]), int(o[1])
+        r0 = self.reference[y0:y0 + raw.shape[0], x0:x0 + raw.shape[1]]
+        cur = band_pass(to_grey(raw))
         lk = self._lk(levels)
         p0 = (ref_pts - o).reshape(-1, 1, 2).astype(np.float32)
         g0 = (guess - o).reshape(-1, 1, 2).astype(np.float32)
@@ -273,25 +227,15 @@ class ImageTracker:
         self._seen_s[ok] = t_s
         self.good[ok] = True
 
-    def local_map(self, points_px: np.ndarray, *, now: bool = False,
-                  among: np.ndarray | None = None) -> tuple[np.ndarray | None, int, float]:
-        """The affine map (2, 3) reference -> now fitted to the features tracked in the last
-        frame within ``radius_px`` of any of ``points_px`` (N, 2): reference-image pixels,
-        or pixels of the last frame with ``now``; with the number of inliers and their RMS
-        residual (px). None when fewer than ``min_inliers`` features are there. ``among``:
-        only these feature indices."""
+    def local_map(self) -> tuple[np.ndarray | None, int, float]:
+        """The affine map (2, 3) reference -> now fitted (RANSAC) to the features tracked in
+        the last frame, with the number of inliers and their RMS residual (px). None when
+        fewer than ``min_inliers`` are tracked."""
         c = self.config
-        near = _near(self.pts if now else self.ref_pts, np.asarray(points_px, np.float32),
-                     c.radius_px)
-        sel = near & self.good
-        if among is not None:
-            only = np.zeros(len(sel), bool)
-            only[among] = True
-            sel &= only
-        n = int(sel.sum())
+        n = int(self.good.sum())
         if n < c.min_inliers:
             return None, n, math.inf
-        src, dst = self.ref_pts[sel], self.pts[sel]
+        src, dst = self.ref_pts[self.good], self.pts[self.good]
         A, inl = cv2.estimateAffine2D(src, dst, method=cv2.RANSAC,
                                       ransacReprojThreshold=3 * c.max_rms_px, refineIters=10)
         if A is None:
@@ -303,12 +247,6 @@ class ImageTracker:
         # The residual says whether one affine map explains the inliers.
         res = _affine_apply(A, src[inl]) - dst[inl]
         return A, k, float(np.sqrt((res**2).sum(axis=1).mean()))
-
-    def features_near(self, ref_points_px: np.ndarray) -> np.ndarray:
-        """Indices of the reference features within ``radius_px`` of the points (reference
-        image)."""
-        return np.flatnonzero(_near(self.ref_pts, np.asarray(ref_points_px, np.float32),
-                                    self.config.radius_px))
 
 
 def _crop(image: np.ndarray, pts: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
@@ -322,30 +260,10 @@ def _crop(image: np.ndarray, pts: np.ndarray, pad: int) -> tuple[np.ndarray, np.
     return image[y0:y1, x0:x1], np.array([x0, y0], float)
 
 
-def _near(pts: np.ndarray, anchors: np.ndarray, radius: float) -> np.ndarray:
-    """(N,) whether each of ``pts`` (N, 2) is within ``radius`` of a point of the
-    polyline/polygon through ``anchors`` (M, 2) (of its vertices when M = 1)."""
-    if len(pts) == 0:
-        return np.zeros(0, bool)
-    a = anchors.reshape(-1, 2).astype(np.float64)
-    p = pts.astype(np.float64)
-    if len(a) == 1:
-        return np.linalg.norm(p - a[0], axis=1) <= radius
-    best = np.full(len(p), np.inf)
-    for s, e in zip(a[:-1], a[1:], strict=True):
-        d = e - s
-        L2 = float(d @ d)
-        t = np.clip(((p - s) @ d) / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(p))
-        best = np.minimum(best, np.linalg.norm(p - (s + t[:, None] * d), axis=1))
-    return best <= radius
-
-
 @dataclass
 class _CameraAnchor:
-    inv_A0: np.ndarray  # (2, 3): drawn pixels -> reference pixels
-    ref_points: np.ndarray  # (N, 2) the drawn points in the reference image
-    A: np.ndarray  # (2, 3) reference -> now, last good fit
-    features: np.ndarray  # indices of the features that make its map
+    tracker: ImageTracker  # its features, from the frame it was drawn on
+    A: np.ndarray = field(default_factory=lambda: np.eye(2, 3))  # drawn -> now, last fit
     A_dot: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))  # per second
     t_s: float = 0.0
     inliers: int = 0
@@ -353,8 +271,8 @@ class _CameraAnchor:
 
 
 class Anchor:
-    """Points drawn on the tissue (per camera (N, 2) pixels at the moment they were drawn)
-    that move with it. Made by :meth:`TissueTracker.anchor`.
+    """Points drawn on the tissue (per camera (N, 2) pixels of the frame they were drawn
+    on) that move with it. Made by :meth:`TissueTracker.anchor`.
 
     ``ok`` is False while it is lost (``reason`` says why); its maps then keep their last
     good values (and no velocity), so what uses it stands still rather than jumping.
@@ -372,18 +290,15 @@ class Anchor:
 
     def map(self, camera: str, drawn_px: np.ndarray) -> np.ndarray:
         """Where pixels drawn at placement (N, 2) or (2,) are now (same shape)."""
-        p = self._parts[camera]
         x = np.asarray(drawn_px, float)
-        ref = _affine_apply(p.inv_A0, x.reshape(-1, 2))
-        return _affine_apply(p.A, ref).reshape(x.shape)
+        return _affine_apply(self._parts[camera].A, x.reshape(-1, 2)).reshape(x.shape)
 
     def unmap(self, camera: str, now_px: np.ndarray) -> np.ndarray:
         """The drawn pixels (same shape) of pixels given where the tissue is now (a
         correction clicked on the present image): the inverse of :meth:`map`."""
-        p = self._parts[camera]
         x = np.asarray(now_px, float)
-        ref = _affine_apply(_affine_inverse(p.A), x.reshape(-1, 2))
-        return _affine_apply(_affine_inverse(p.inv_A0), ref).reshape(x.shape)
+        inv = _affine_inverse(self._parts[camera].A)
+        return _affine_apply(inv, x.reshape(-1, 2)).reshape(x.shape)
 
     def velocity(self, camera: str, drawn_px: np.ndarray, drawn_velocity_px_s=None
                  ) -> np.ndarray:
@@ -391,13 +306,11 @@ class Anchor:
         at ``drawn_velocity_px_s`` in the drawn image (a path's desired point): the
         tissue's motion plus the drawn motion carried by the map."""
         p = self._parts[camera]
-        x = np.asarray(drawn_px, float)
-        ref = _affine_apply(p.inv_A0, x.reshape(-1, 2))
-        v = _affine_apply(p.A_dot, ref) if self.ok else np.zeros_like(ref)
+        x = np.asarray(drawn_px, float).reshape(-1, 2)
+        v = _affine_apply(p.A_dot, x) if self.ok else np.zeros_like(x)
         if drawn_velocity_px_s is not None:
-            L = p.A[:, :2] @ p.inv_A0[:, :2]
-            v = v + np.asarray(drawn_velocity_px_s, float).reshape(-1, 2) @ L.T
-        return v.reshape(x.shape)
+            v = v + np.asarray(drawn_velocity_px_s, float).reshape(-1, 2) @ p.A[:, :2].T
+        return v.reshape(np.shape(drawn_px))
 
     def quality(self) -> dict[str, dict]:
         return {c: {"inliers": p.inliers, "rms_px": round(p.rms_px, 3)}
@@ -409,8 +322,8 @@ class Anchor:
 
 
 class TissueTracker:
-    """The tissue tracking of a set of cameras: an :class:`ImageTracker` per camera, and the
-    live anchors, updated together by :meth:`update` with each new frame set.
+    """The tissue tracking of a set of cameras: the last frames, and the anchors made on
+    them, updated by :meth:`update` with each new frame set.
 
     Parameters
     ----------
@@ -420,45 +333,45 @@ class TissueTracker:
 
     def __init__(self, cameras: tuple[str, ...], config: TrackingConfig | None = None) -> None:
         self.config = config or TrackingConfig()
-        self.trackers = {c: ImageTracker(self.config) for c in cameras}
-        self._anchors: weakref.WeakSet[Anchor] = weakref.WeakSet()
-        self.last_update_s = 0.0  # compute time of the last update (s)
+        self._cameras = tuple(cameras)
+        self._last: dict[str, tuple[np.ndarray, float]] = {}  # camera -> (image, t_s)
+        self._reference: dict[str, tuple[int, np.ndarray]] = {}  # band-passed, by frame id
         self._spots: dict[str, np.ndarray | None] = {}
+        self.last_update_s = 0.0  # compute time of the last update (s)
 
     @property
     def cameras(self) -> tuple[str, ...]:
-        return tuple(self.trackers)
+        return self._cameras
 
     def update(self, images: Mapping[str, np.ndarray], t_s: Mapping[str, float],
-               spots_px: Mapping[str, np.ndarray | None]) -> None:
-        """Track every camera's features into its new frame (BGR or grey uint8), then
-        refit every live anchor. Starts the reference at the first call."""
+               spots_px: Mapping[str, np.ndarray | None], *,
+               anchors: list[Anchor] | tuple[Anchor, ...] = ()) -> None:
+        """A new frame per camera (BGR or grey uint8, kept: copied), exposed at ``t_s``,
+        with the spot seen in it; ``anchors`` (those in use) followed into it and refit.
+        Anchors left out keep their last map: brought back into use later, they are
+        searched for again."""
         import time as _time
 
         t0 = _time.perf_counter()
-        anchors = list(self._anchors)
-        for c, tr in self.trackers.items():
-            spot = spots_px.get(c)
-            if not tr.started:
-                tr.start(to_grey(images[c]), t_s[c], spot_px=spot)
-                continue
-            used = [a._parts[c].features for a in anchors if c in a._parts]
-            active = np.unique(np.concatenate(used)) if used else np.zeros(0, int)
-            tr.update(images[c], t_s[c], spot_px=spot, active=active)
-        self._spots = dict(spots_px)
+        for c in self._cameras:
+            self._last[c] = (images[c].copy(), float(t_s[c]))
+        self._spots = {c: spots_px.get(c) for c in self._cameras}
         for a in anchors:
+            for c, part in a._parts.items():
+                image, t = self._last[c]
+                part.tracker.update(image, t, spot_px=self._spots.get(c))
             self._refit(a)
             if not a.ok:  # hidden for a while, or moved faster than predicted: search wider
                 for c, part in a._parts.items():
-                    self.trackers[c].recover(part.features, spot_px=self._spots.get(c))
+                    part.tracker.recover(spot_px=self._spots.get(c))
                 self._refit(a)
         self.last_update_s = _time.perf_counter() - t0
 
     def _refit(self, anchor: Anchor) -> None:
         lost = []
         for c, part in anchor._parts.items():
-            tr = self.trackers[c]
-            A, n, rms = tr.local_map(part.ref_points, among=part.features)
+            tr = part.tracker
+            A, n, rms = tr.local_map()
             part.inliers, part.rms_px = n, (rms if math.isfinite(rms) else 0.0)
             if A is None or rms > self.config.max_rms_px:
                 lost.append(f"{c} image: {n} features tracked, {self.config.min_inliers} "
@@ -467,47 +380,46 @@ class TissueTracker:
                             f"({rms:.2f} px RMS)")
                 part.A_dot = np.zeros((2, 3))
                 continue
-            dt = (tr.t_s or 0.0) - part.t_s
+            dt = tr.t_s - part.t_s
             if dt > 0:
                 part.A_dot = (A - part.A) / dt
-            part.A, part.t_s = A, tr.t_s or 0.0
+            part.A, part.t_s = A, tr.t_s
         anchor.ok = not lost
         anchor.reason = "" if not lost else (f"{anchor.label}: tissue tracking lost ("
                                              + "; ".join(lost) + ")")
 
     def anchor(self, drawn_px: Mapping[str, np.ndarray], *, label: str = "target") -> Anchor:
-        """Anchor points drawn in the last frames (per camera (N, 2) or (2,) px) to the
-        tissue. Raises :class:`AnchorError` when a camera has not started or too little
-        texture is tracked around them."""
+        """Anchor points drawn on the last frames (per camera (N, 2) or (2,) px) to the
+        tissue around them. Raises :class:`AnchorError` when no frame has come yet or too
+        little texture is there (the features within ``radius_px``, or twice that when
+        those are too few)."""
+        c_ = self.config
         parts = {}
         for c, pts in drawn_px.items():
-            if c not in self.trackers:
+            if c not in self._cameras:
                 raise AnchorError(f"camera {c!r} is not tracked")
-            tr = self.trackers[c]
-            if not tr.started:
+            if c not in self._last:
                 raise AnchorError("no camera frame tracked yet")
+            image, t = self._last[c]
+            grey = to_grey(image)
+            ref = self._reference.get(c)
+            if ref is None or ref[0] != id(image):
+                ref = (id(image), band_pass(grey))
+                self._reference[c] = ref
             x = np.asarray(pts, float).reshape(-1, 2)
-            tr.track_all(spot_px=self._spots.get(c))
-            A0, n, rms = tr.local_map(x, now=True)  # the features around them now
-            if A0 is None or rms > self.config.max_rms_px:
+            for radius in (c_.radius_px, 2 * c_.radius_px):
+                cfg = replace(c_, radius_px=radius)
+                tr = ImageTracker(grey, x, t, spot_px=self._spots.get(c), config=cfg,
+                                  reference=ref[1])
+                if len(tr.ref_pts) >= 2 * c_.min_inliers:
+                    break
+            if len(tr.ref_pts) < c_.min_inliers:
                 raise AnchorError(
-                    f"{label}: too little tissue texture is tracked around it in the {c} "
-                    f"image ({n} features within {self.config.radius_px:.0f} px, "
-                    f"{self.config.min_inliers} needed)" if A0 is None else
-                    f"{label}: the tissue around it in the {c} image does not move as one "
-                    f"({rms:.2f} px RMS)")
-            inv = _affine_inverse(A0)
-            ref = _affine_apply(inv, x)
-            parts[c] = _CameraAnchor(inv_A0=inv, ref_points=ref, A=A0,
-                                     features=tr.features_near(ref), t_s=tr.t_s or 0.0,
-                                     inliers=n, rms_px=rms)
-        a = Anchor(parts, label)
-        self._anchors.add(a)
-        return a
-
-    @property
-    def anchors(self) -> list[Anchor]:
-        return list(self._anchors)
+                    f"{label}: too little tissue texture around it in the {c} image "
+                    f"({len(tr.ref_pts)} features within {2 * c_.radius_px:.0f} px, "
+                    f"{c_.min_inliers} needed)")
+            parts[c] = _CameraAnchor(tr, t_s=t, inliers=len(tr.ref_pts))
+        return Anchor(parts, label)
 
 
 @dataclass

@@ -181,13 +181,25 @@ class SimulatedBench:
             return None
         return tissue.texture_coords(P + t2 * d2)[0]
 
-    def tissue_point_mm(self, st_mm: Sequence[float]) -> np.ndarray:
-        """World position (3,) mm now of the material point ``st_mm`` (2,)."""
+    def tissue_point_mm(self, st_mm: Sequence[float], *, time_s: float | None = None
+                        ) -> np.ndarray:
+        """World position (3,) mm at ``time_s`` (default now) of the material point
+        ``st_mm`` (2,)."""
         st = np.asarray(st_mm, float)[None]
         tissue = self.rig.tissue
         if isinstance(tissue, MovingSurface):
-            return tissue.material2world_mm(st)[0]
+            return tissue.material2world_mm(st, time_s)[0]
         return MovingSurface(tissue, TissueMotion()).material2world_mm(st)[0]
+
+    def rig_at(self, time_s: float) -> Rig:
+        """A copy of the rig with the tissue where it is at ``time_s`` (the rig itself when
+        the tissue does not move): for the ground truth of a past instant, from any
+        thread."""
+        if not self.tissue_moves:
+            return self.rig
+        rig = copy.copy(self.rig)
+        rig.tissue = MovingSurface(self.rig.tissue.rest, self.rig.tissue.motion, time_s=time_s)
+        return rig
 
     def spot_mm(self) -> np.ndarray | None:
         """Where the beam hits the tissue now (3,) mm, None when it misses."""

@@ -9,8 +9,13 @@
   more, STOP (latching) then RESET, no-fire zones deleted, stereo mode, default law and
   gain; the mirror is moved back (``/api/mirror/recover``), or the console restarted, if an
   earlier test left the spot lost, so failures do not cascade.
-- ``browser`` (session): headless Chromium at /usr/bin/chromium (Playwright cannot download
-  browsers here). Missing Chromium or Playwright is a failure, not a skip.
+- ``browser`` (package): headless Chromium at /usr/bin/chromium (Playwright cannot download
+  browsers here), launched from the package's ``playwright_sync``. Missing Chromium or
+  Playwright is a failure, not a skip.
+- A module that needs the console started with other options (``ConsoleServer.extra_args``)
+  overrides ``console_server`` and ``browser`` with module-scoped ones (see
+  :func:`running_console`, :func:`chromium`, :func:`pause_default_console`); ``server`` and
+  ``page`` then use its console for that module, the other modules the default one.
 - ``page`` (per test): a fresh 1280x800 context on the console page in its default layout
   (the real viser 3D view embedded), collecting console errors, ready once the page holds
   the control lease (its presence worker heartbeats every 100 ms); a full-page screenshot
@@ -23,6 +28,7 @@ that fails because the page or the console was starved of CPU shows a defect.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -73,6 +79,9 @@ class ConsoleServer:
     proc: subprocess.Popen | None = None
     starts: int = 0
     last_exit: dict = field(default_factory=dict)
+    # More command-line options of ``python -m app`` (e.g. ``("--tissue-motion",
+    # "breathing")``), after the harness's own.
+    extra_args: tuple[str, ...] = ()
 
     @property
     def base_url(self) -> str:
@@ -100,7 +109,7 @@ class ConsoleServer:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "app", "--port", str(self.port),
                  "--viser-port", str(self.viser_port), f"--token={self.token}",
-                 "--db", str(self.db_path)],
+                 "--db", str(self.db_path), *self.extra_args],
                 cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
             )
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -227,24 +236,55 @@ def artifacts_dir() -> Path:
     return ARTIFACTS
 
 
-# Package scope: the console and Chromium stop when the browser tests end, so that the
-# unit tests after them (timed loops, the soak) do not share the 2 cores with them.
-@pytest.fixture(scope="package")
-def console_server(artifacts_dir: Path):
+@contextlib.contextmanager
+def running_console(artifacts_dir: Path, log_name: str = "console.log",
+                    db_name: str = "sessions.sqlite", extra_args: tuple[str, ...] = ()):
+    """A console on free ports with a fresh log and session recording (``artifacts_dir /
+    log_name``, ``artifacts_dir / db_name``), started, and stopped at the end (which fails if
+    it hangs or leaves a port taken)."""
     port, viser_port = free_port(), free_port()
     while viser_port == port:
         viser_port = free_port()
-    log_path = artifacts_dir / "console.log"
+    log_path = artifacts_dir / log_name
     log_path.write_text("")
-    db_path = artifacts_dir / "sessions.sqlite"
+    db_path = artifacts_dir / db_name
     for suffix in ("", "-wal", "-shm", "-journal"):  # a fresh recording per run
         Path(str(db_path) + suffix).unlink(missing_ok=True)
-    server = ConsoleServer(port, viser_port, secrets.token_urlsafe(18), log_path, db_path)
+    server = ConsoleServer(port, viser_port, secrets.token_urlsafe(18), log_path, db_path,
+                           extra_args=tuple(extra_args))
     try:
         server.start()
         yield server
     finally:
-        server.stop()  # fails if it hangs or leaves a port taken
+        server.stop()
+
+
+# The package's default console, once started (see pause_default_console).
+_default_console: ConsoleServer | None = None
+
+
+def pause_default_console() -> None:
+    """Stop the package's default console if it is running (a module that starts its own
+    console with other options calls this, so that the two do not share the 2 cores); the
+    ``server`` fixture starts it again when a later test needs it."""
+    if _default_console is not None and _default_console.running:
+        _default_console.stop()
+
+
+# Package scope: the console and Chromium stop when the browser tests end, so that the
+# unit tests after them (timed loops, the soak) do not share the 2 cores with them.
+# A module that needs a console started with other options overrides ``console_server``
+# (module scope, with :func:`running_console`) and ``browser`` (with :func:`chromium`):
+# the ``server`` and ``page`` fixtures then use that console for that module only.
+@pytest.fixture(scope="package")
+def console_server(artifacts_dir: Path):
+    global _default_console
+    with running_console(artifacts_dir) as server:
+        _default_console = server
+        try:
+            yield server
+        finally:
+            _default_console = None
 
 
 def _spot_seen(server: ConsoleServer) -> bool:
@@ -287,9 +327,9 @@ def server(console_server: ConsoleServer) -> ConsoleServer:
 
 
 @pytest.fixture(scope="package")
-def browser(console_server: ConsoleServer):
-    """Headless Chromium. It depends on the server so that it closes first: an open MJPEG
-    stream keeps the server's graceful shutdown waiting."""
+def playwright_sync():
+    """Playwright's sync API, started once for the package (one per process: the browsers
+    of the package and of a module with its own console are both launched from it)."""
     if not Path(CHROMIUM).exists():
         pytest.fail(f"Chromium not found at {CHROMIUM}: install Debian's 'chromium' package "
                     f"(apt-get install chromium); the browser tests cannot run without it")
@@ -298,14 +338,29 @@ def browser(console_server: ConsoleServer):
     except ImportError as exc:
         pytest.fail(f"Playwright is not installed ({exc}): pip install playwright")
     with sync_playwright() as pw:
-        try:
-            b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        except Exception as exc:  # noqa: BLE001 - report any launch failure clearly
-            pytest.fail(f"could not launch {CHROMIUM}: {exc}")
-        try:
-            yield b
-        finally:
-            b.close()
+        yield pw
+
+
+@contextlib.contextmanager
+def chromium(pw):
+    """Headless Chromium launched from ``pw`` (the ``playwright_sync`` fixture), closed at the
+    end."""
+    try:
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+    except Exception as exc:  # noqa: BLE001 - report any launch failure clearly
+        pytest.fail(f"could not launch {CHROMIUM}: {exc}")
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+@pytest.fixture(scope="package")
+def browser(playwright_sync, console_server: ConsoleServer):
+    """Headless Chromium. It depends on the server so that it closes first: an open MJPEG
+    stream keeps the server's graceful shutdown waiting."""
+    with chromium(playwright_sync) as b:
+        yield b
 
 
 @dataclass
