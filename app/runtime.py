@@ -248,6 +248,8 @@ class Console:
             self.bench.close()  # laser off, mirror held and released, cameras closed
         except Exception:
             log.exception("closing the bench failed")
+        if self.loop.tracking is not None:
+            self.loop.tracking.close()
         if self.images is not None:
             self.images.stop()
         if self.recorder is not None and self.dose is not None and self.dose.emitting_s > 0:
@@ -355,7 +357,8 @@ class Console:
         on = opts.tissue_tracking == "on" or (
             opts.tissue_tracking == "auto" and sim is not None and sim.tissue_moves)
         cams = tuple(c for c in ("left", "right") if c in self.bench.cameras.camera_names)
-        return TissueTracker(cams) if on else None
+        # Its own thread: the loop steps on while a frame pair is tracked (1.5-3 ms).
+        return TissueTracker(cams, threaded=True) if on else None
 
     def _loop_snapshot(self, faults: list[dict] | None = None) -> dict:
         loop = self.loop

@@ -263,9 +263,9 @@ def _crop(image: np.ndarray, pts: np.ndarray, pad: int) -> tuple[np.ndarray, np.
 @dataclass
 class _CameraAnchor:
     tracker: ImageTracker  # its features, from the frame it was drawn on
-    A: np.ndarray = field(default_factory=lambda: np.eye(2, 3))  # drawn -> now, last fit
-    A_dot: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))  # per second
-    t_s: float = 0.0
+    # The last fit, replaced as one tuple (a tracking thread writes it, the loop reads it):
+    # A (2, 3) drawn -> the frame at t_s, its rate A_dot (per second), t_s.
+    fit: tuple[np.ndarray, np.ndarray, float] = (np.eye(2, 3), np.zeros((2, 3)), 0.0)
     inliers: int = 0
     rms_px: float = 0.0
 
@@ -278,26 +278,38 @@ class Anchor:
     good values (and no velocity), so what uses it stands still rather than jumping.
     """
 
-    def __init__(self, parts: dict[str, _CameraAnchor], label: str) -> None:
+    def __init__(self, parts: dict[str, _CameraAnchor], label: str,
+                 frame_s: Mapping[str, float] | None = None) -> None:
         self._parts = parts
         self.label = label
         self.ok = True
         self.reason = ""
+        # The last frame's exposure time per camera (the tracker's): the maps are given
+        # there, extrapolated from the last fit when the tracking runs a frame behind.
+        self._frame_s = frame_s if frame_s is not None else {}
 
     @property
     def cameras(self) -> tuple[str, ...]:
         return tuple(self._parts)
 
+    def _A(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        A, A_dot, t = self._parts[camera].fit
+        if not self.ok:
+            return A, np.zeros((2, 3))
+        dt = self._frame_s.get(camera, t) - t
+        return (A + A_dot * dt if dt > 0 else A), A_dot
+
     def map(self, camera: str, drawn_px: np.ndarray) -> np.ndarray:
-        """Where pixels drawn at placement (N, 2) or (2,) are now (same shape)."""
+        """Where pixels drawn at placement (N, 2) or (2,) are in the last frame (same
+        shape)."""
         x = np.asarray(drawn_px, float)
-        return _affine_apply(self._parts[camera].A, x.reshape(-1, 2)).reshape(x.shape)
+        return _affine_apply(self._A(camera)[0], x.reshape(-1, 2)).reshape(x.shape)
 
     def unmap(self, camera: str, now_px: np.ndarray) -> np.ndarray:
         """The drawn pixels (same shape) of pixels given where the tissue is now (a
         correction clicked on the present image): the inverse of :meth:`map`."""
         x = np.asarray(now_px, float)
-        inv = _affine_inverse(self._parts[camera].A)
+        inv = _affine_inverse(self._A(camera)[0])
         return _affine_apply(inv, x.reshape(-1, 2)).reshape(x.shape)
 
     def velocity(self, camera: str, drawn_px: np.ndarray, drawn_velocity_px_s=None
@@ -305,11 +317,11 @@ class Anchor:
         """Image velocity (px/s) now of drawn pixels (N, 2) or (2,) that themselves move
         at ``drawn_velocity_px_s`` in the drawn image (a path's desired point): the
         tissue's motion plus the drawn motion carried by the map."""
-        p = self._parts[camera]
+        A, A_dot = self._A(camera)
         x = np.asarray(drawn_px, float).reshape(-1, 2)
-        v = _affine_apply(p.A_dot, x) if self.ok else np.zeros_like(x)
+        v = _affine_apply(A_dot, x) if self.ok else np.zeros_like(x)
         if drawn_velocity_px_s is not None:
-            v = v + np.asarray(drawn_velocity_px_s, float).reshape(-1, 2) @ p.A[:, :2].T
+            v = v + np.asarray(drawn_velocity_px_s, float).reshape(-1, 2) @ A[:, :2].T
         return v.reshape(np.shape(drawn_px))
 
     def quality(self) -> dict[str, dict]:
@@ -331,9 +343,15 @@ class TissueTracker:
     config : :class:`TrackingConfig`.
     """
 
-    def __init__(self, cameras: tuple[str, ...], config: TrackingConfig | None = None) -> None:
+    def __init__(self, cameras: tuple[str, ...], config: TrackingConfig | None = None, *,
+                 threaded: bool = False) -> None:
         self.config = config or TrackingConfig()
         self._cameras = tuple(cameras)
+        self.threaded = threaded
+        self._executor = None
+        self._job = None
+        self.skipped = 0  # frames not tracked: the thread was still on the one before
+        self._frame_s: dict[str, float] = {}
         self._last: dict[str, tuple[np.ndarray, float]] = {}  # camera -> (image, t_s)
         self._reference: dict[str, tuple[int, np.ndarray]] = {}  # band-passed, by frame id
         self._spots: dict[str, np.ndarray | None] = {}
@@ -349,21 +367,50 @@ class TissueTracker:
         """A new frame per camera (BGR or grey uint8, kept: copied), exposed at ``t_s``,
         with the spot seen in it; ``anchors`` (those in use) followed into it and refit.
         Anchors left out keep their last map: brought back into use later, they are
-        searched for again."""
+        searched for again.
+
+        ``threaded``: the following runs in the tracker's own thread (OpenCV releases the
+        GIL: the loop goes on meanwhile); until it is done the anchors' maps are their last
+        fit extrapolated to this frame's time. A frame that comes while the thread is
+        still busy is not tracked (``skipped``). An exception in the thread is raised here,
+        at the next call."""
+        for c in self._cameras:
+            self._last[c] = (images[c].copy(), float(t_s[c]))
+            self._frame_s[c] = float(t_s[c])
+        self._spots = spots = {c: spots_px.get(c) for c in self._cameras}
+        frames = dict(self._last)
+        if not self.threaded:
+            self._follow(frames, spots, list(anchors))
+            return
+        if self._job is not None:
+            if not self._job.done():
+                self.skipped += 1
+                return
+            self._job.result()  # raises what the thread raised
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="tissue-tracking")
+        self._job = self._executor.submit(self._follow, frames, spots, list(anchors))
+
+    def close(self) -> None:
+        """Stop the tracking thread (threaded mode)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
+
+    def _follow(self, frames, spots, anchors: list[Anchor]) -> None:
         import time as _time
 
         t0 = _time.perf_counter()
-        for c in self._cameras:
-            self._last[c] = (images[c].copy(), float(t_s[c]))
-        self._spots = {c: spots_px.get(c) for c in self._cameras}
         for a in anchors:
             for c, part in a._parts.items():
-                image, t = self._last[c]
-                part.tracker.update(image, t, spot_px=self._spots.get(c))
+                image, t = frames[c]
+                part.tracker.update(image, t, spot_px=spots.get(c))
             self._refit(a)
             if not a.ok:  # hidden for a while, or moved faster than predicted: search wider
                 for c, part in a._parts.items():
-                    part.tracker.recover(spot_px=self._spots.get(c))
+                    part.tracker.recover(spot_px=spots.get(c))
                 self._refit(a)
         self.last_update_s = _time.perf_counter() - t0
 
@@ -378,12 +425,11 @@ class TissueTracker:
                             "needed" if A is None else
                             f"{c} image: the tissue around it does not move as one "
                             f"({rms:.2f} px RMS)")
-                part.A_dot = np.zeros((2, 3))
+                part.fit = (part.fit[0], np.zeros((2, 3)), part.fit[2])
                 continue
-            dt = tr.t_s - part.t_s
-            if dt > 0:
-                part.A_dot = (A - part.A) / dt
-            part.A, part.t_s = A, tr.t_s
+            A0, A_dot, t0 = part.fit
+            dt = tr.t_s - t0
+            part.fit = (A, (A - A0) / dt if dt > 0 else A_dot, tr.t_s)
         anchor.ok = not lost
         anchor.reason = "" if not lost else (f"{anchor.label}: tissue tracking lost ("
                                              + "; ".join(lost) + ")")
@@ -418,8 +464,9 @@ class TissueTracker:
                     f"{label}: too little tissue texture around it in the {c} image "
                     f"({len(tr.ref_pts)} features within {2 * c_.radius_px:.0f} px, "
                     f"{c_.min_inliers} needed)")
-            parts[c] = _CameraAnchor(tr, t_s=t, inliers=len(tr.ref_pts))
-        return Anchor(parts, label)
+            parts[c] = _CameraAnchor(tr, fit=(np.eye(2, 3), np.zeros((2, 3)), t),
+                                     inliers=len(tr.ref_pts))
+        return Anchor(parts, label, self._frame_s)
 
 
 @dataclass

@@ -125,17 +125,19 @@ def test_an_anchor_follows_its_tissue_point_in_both_images():
     bench = _moving_bench()
     bench.laser_on = False
     tracker = TissueTracker(("left", "right"))
+    anchors = []
 
     def feed():
         fr = bench.cameras.grab()
         tracker.update({c: f.image for c, f in fr.items()}, {c: f.stamp_s for c, f in fr.items()},
-                       {})
+                       {}, anchors=anchors)
 
     feed()
     st = bench.tissue_point("left", (330.0, 250.0))
     X = bench.tissue_point_mm(st)
     drawn = {c: _project(bench, c, X) for c in ("left", "right")}
     anchor = tracker.anchor(drawn)
+    anchors.append(anchor)
     worst, moved = 0.0, 0.0
     for _ in range(400):  # 4 s at 100 frames/s
         for _ in range(5):
@@ -153,13 +155,16 @@ def test_an_anchor_follows_its_tissue_point_in_both_images():
 def test_an_anchor_needs_texture_around_it():
     bench = _moving_bench()
     bench.laser_on = False
+    yy, xx = np.mgrid[0:480, 0:640]
+    bench.covers["left"] = np.hypot(xx - 320, yy - 240) < 150  # an instrument's flat shaft
     tracker = TissueTracker(("left",))
     fr = bench.cameras.grab()
     tracker.update({"left": fr["left"].image}, {"left": 0.0}, {})
     from servo.tissue_tracking import AnchorError
 
     with pytest.raises(AnchorError, match="too little tissue texture"):
-        tracker.anchor({"left": np.array([5.0, 5.0])})  # the endoscope's black housing
+        tracker.anchor({"left": np.array([320.0, 240.0])})
+    assert tracker.anchor({"left": np.array([320.0, 240.0 + 190.0])}).ok  # the tissue beside
 
 
 def test_tracking_config_refuses_bad_values():
@@ -170,11 +175,11 @@ def test_tracking_config_refuses_bad_values():
 
 
 # -- the loop on moving tissue ----------------------------------------------------------------
-def _loop(bench, mode, *, tracking=True):
+def _loop(bench, mode, *, tracking=True, threaded=False):
     cal = bench.calibrate()
     cams = LoopConfig(mode=mode).cameras
     loop = ServoLoop(bench, calibration=cal, config=LoopConfig(mode=mode),
-                     tracking=TissueTracker(cams) if tracking else None)
+                     tracking=TissueTracker(cams, threaded=threaded) if tracking else None)
     loop.start()
     loop.run(10)
     return loop
@@ -203,17 +208,20 @@ def _hold_errors_mm(bench, loop, st, seconds, *, skip_s=2.0):
     return np.array(out)
 
 
-@pytest.mark.parametrize("mode", ["stereo", "mono"])
-def test_a_clicked_target_stays_on_the_breathing_tissue(mode):
+@pytest.mark.parametrize("mode, threaded", [("stereo", False), ("mono", False),
+                                            ("stereo", True)])
+def test_a_clicked_target_stays_on_the_breathing_tissue(mode, threaded):
     """Issue 13's goal: the beam on the clicked tissue point within 0.05 mm RMS, 0.15 mm
-    max (breathing 2 mm + pulsation 0.2 mm, cameras at 100 frames/s)."""
+    max (breathing 2 mm + pulsation 0.2 mm, cameras at 100 frames/s). Threaded: the
+    tracking in its own thread (the console's), a frame or more behind the loop."""
     bench = _moving_bench()
-    loop = _loop(bench, mode)
+    loop = _loop(bench, mode, threaded=threaded)
     st = _click(bench, loop)
     e = _hold_errors_mm(bench, loop, st, 7.0)
     rms = float(np.sqrt((e**2).mean()))
     assert rms < 0.05 and e.max() < 0.15, (rms, e.max())
     assert loop.interlock.conditions.anchored and loop.anchor_problem is None
+    loop.tracking.close()
 
 
 def test_without_tracking_the_beam_stays_on_the_pixel_and_the_tissue_moves_away():
