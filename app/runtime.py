@@ -358,7 +358,8 @@ class Console:
             opts.tissue_tracking == "auto" and sim is not None and sim.tissue_moves)
         cams = tuple(c for c in ("left", "right") if c in self.bench.cameras.camera_names)
         # Its own thread: the loop steps on while a frame pair is tracked (1.5-3 ms).
-        return TissueTracker(cams, threaded=True) if on else None
+        return TissueTracker(cams, threaded=True,
+                             F_left_right=self.calibration.F_left_right) if on else None
 
     def _loop_snapshot(self, faults: list[dict] | None = None) -> dict:
         loop = self.loop

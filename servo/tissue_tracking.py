@@ -56,6 +56,11 @@ class TrackingConfig:
     radius_px : the features within this distance of an anchor's points make its map.
     min_inliers : fewer RANSAC inliers than this and the anchor is lost.
     max_rms_px : the inliers' RMS distance from the fitted map above which it is lost.
+    max_epipolar_change_px : in stereo, how much the left and right anchors of the same
+        drawn points may drift apart across the epipolar geometry (the change of their
+        distance to each other's epipolar line since they were drawn) before the anchor
+        is lost: each image tracks on its own, and a pair that stops meeting the epipolar
+        constraint no longer names one tissue point.
     min_grey : darker pixels are not tissue (the endoscope's housing, beyond the fold).
     """
 
@@ -69,11 +74,12 @@ class TrackingConfig:
     radius_px: float = 45.0
     min_inliers: int = 8
     max_rms_px: float = 0.5
+    max_epipolar_change_px: float = 1.5
     min_grey: int = 45
 
     def __post_init__(self) -> None:
         for name in ("min_distance_px", "fb_max_px", "spot_mask_px", "radius_px",
-                     "max_rms_px", "quality"):
+                     "max_rms_px", "quality", "max_epipolar_change_px"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive and finite, got {v!r}")
@@ -279,8 +285,11 @@ class Anchor:
     """
 
     def __init__(self, parts: dict[str, _CameraAnchor], label: str,
-                 frame_s: Mapping[str, float] | None = None) -> None:
+                 frame_s: Mapping[str, float] | None = None,
+                 drawn: Mapping[str, np.ndarray] | None = None) -> None:
         self._parts = parts
+        self._drawn = dict(drawn or {})  # camera -> (N, 2) the drawn points
+        self._epipolar0: np.ndarray | None = None  # their epipolar distances when drawn
         self.label = label
         self.ok = True
         self.reason = ""
@@ -341,11 +350,17 @@ class TissueTracker:
     ----------
     cameras : the camera names tracked.
     config : :class:`TrackingConfig`.
+    threaded : track in a thread of its own (:meth:`update`).
+    F_left_right : the fundamental matrix in pixels (``p_right^T F p_left = 0``): with it,
+        an anchor drawn in both images is lost when the pair drifts off the epipolar
+        geometry (``max_epipolar_change_px``).
     """
 
     def __init__(self, cameras: tuple[str, ...], config: TrackingConfig | None = None, *,
-                 threaded: bool = False) -> None:
+                 threaded: bool = False, F_left_right: np.ndarray | None = None) -> None:
         self.config = config or TrackingConfig()
+        # p_right^T F p_left = 0 (pixels): the stereo check of anchors drawn in both images.
+        self.F_left_right = None if F_left_right is None else np.asarray(F_left_right, float)
         self._cameras = tuple(cameras)
         self.threaded = threaded
         self._executor = None
@@ -430,9 +445,34 @@ class TissueTracker:
             A0, A_dot, t0 = part.fit
             dt = tr.t_s - t0
             part.fit = (A, (A - A0) / dt if dt > 0 else A_dot, tr.t_s)
+        if not lost:
+            drift = self._epipolar_drift(anchor)
+            if drift is not None and drift > self.config.max_epipolar_change_px:
+                lost.append(f"the left and right images disagree: the pair moved {drift:.1f}"
+                            " px off the epipolar geometry")
         anchor.ok = not lost
         anchor.reason = "" if not lost else (f"{anchor.label}: tissue tracking lost ("
                                              + "; ".join(lost) + ")")
+
+    def _epipolar_distances(self, anchor: Anchor, pairs: Mapping[str, np.ndarray]
+                            ) -> np.ndarray:
+        F = self.F_left_right
+        left = np.column_stack([pairs["left"], np.ones(len(pairs["left"]))])
+        right = np.column_stack([pairs["right"], np.ones(len(pairs["right"]))])
+        lines = left @ F.T  # epipolar lines in the right image
+        return np.einsum("ij,ij->i", right, lines) / np.hypot(lines[:, 0], lines[:, 1])
+
+    def _epipolar_drift(self, anchor: Anchor) -> float | None:
+        """How far (px) the anchor's left/right pair moved off the epipolar geometry since
+        it was drawn (None: not a stereo anchor, or no F)."""
+        d = anchor._drawn
+        if self.F_left_right is None or not {"left", "right"} <= set(d) or \
+                len(d["left"]) != len(d["right"]):
+            return None
+        if anchor._epipolar0 is None:
+            anchor._epipolar0 = self._epipolar_distances(anchor, d)
+        now = {c: anchor.map(c, d[c]) for c in ("left", "right")}
+        return float(np.abs(self._epipolar_distances(anchor, now) - anchor._epipolar0).max())
 
     def anchor(self, drawn_px: Mapping[str, np.ndarray], *, label: str = "target") -> Anchor:
         """Anchor points drawn on the last frames (per camera (N, 2) or (2,) px) to the
@@ -466,7 +506,8 @@ class TissueTracker:
                     f"{c_.min_inliers} needed)")
             parts[c] = _CameraAnchor(tr, fit=(np.eye(2, 3), np.zeros((2, 3)), t),
                                      inliers=len(tr.ref_pts))
-        return Anchor(parts, label, self._frame_s)
+        return Anchor(parts, label, self._frame_s,
+                      {c: np.asarray(p, float).reshape(-1, 2) for c, p in drawn_px.items()})
 
 
 @dataclass

@@ -124,7 +124,8 @@ def test_moving_surface_wraps_a_cap_as_well():
 def test_an_anchor_follows_its_tissue_point_in_both_images():
     bench = _moving_bench()
     bench.laser_on = False
-    tracker = TissueTracker(("left", "right"))
+    F = bench.calibrate().F_left_right
+    tracker = TissueTracker(("left", "right"), F_left_right=F)
     anchors = []
 
     def feed():
@@ -148,8 +149,21 @@ def test_an_anchor_follows_its_tissue_point_in_both_images():
             truth = _project(bench, c, X)
             worst = max(worst, float(np.hypot(*(anchor.map(c, drawn[c]) - truth))))
             moved = max(moved, float(np.hypot(*(truth - drawn[c]))))
-        assert anchor.ok, anchor.reason
+        assert anchor.ok, anchor.reason  # the stereo check raises no false alarm
     assert moved > 30 and worst < 0.3, (moved, worst)
+    # A right anchor pushed 3 px across the epipolar lines (about vertical here) no longer
+    # names the same tissue point as the left one: the stereo check says so.
+    part = anchor._parts["right"]
+    A, A_dot, t = part.fit
+    part.fit = (A + np.array([[0, 0, 0.0], [0, 0, 3.0]]), A_dot, t)
+    assert tracker._epipolar_drift(anchor) > 2.5
+    feed()
+    assert anchor.ok  # refit from the features: back on the tissue
+    part.tracker.pts[:, 1] += 3.0  # every right feature 3 px off: a consistent, wrong map
+    part.tracker.update = lambda *a, **k: None  # (frozen there)
+    part.tracker.recover = lambda *a, **k: None
+    feed()
+    assert not anchor.ok and "left and right images disagree" in anchor.reason
 
 
 def test_an_anchor_needs_texture_around_it():
