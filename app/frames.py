@@ -47,16 +47,19 @@ class JpegEncoder:
     Parameters
     ----------
     source : callable
-        Returns the latest frames (a dict the encoder may keep); called from the thread.
+        Returns the latest frames (a dict the encoder may keep), or ``(frames, stamps)``
+        with their exposure times (camera -> s, the bench clock: what :meth:`shown_s`
+        reports); called from the thread.
     fps : float
         Encoding rate (Hz).
     quality : int
         JPEG quality (0-100).
     """
 
-    def __init__(self, source: Callable[[], dict[str, np.ndarray]], *, fps: float,
-                 quality: int) -> None:
+    def __init__(self, source: Callable[[], dict[str, np.ndarray] | tuple[dict, dict]], *,
+                 fps: float, quality: int) -> None:
         self._source = source
+        self._shown: dict[str, float] = {}
         self.fps = fps
         self.quality = quality
         self.seq = 0  #: incremented at every encoded set of frames
@@ -88,6 +91,12 @@ class JpegEncoder:
             self._thread.join(timeout=timeout_s)
             self._thread = None
 
+    def shown_s(self, camera: str) -> float | None:
+        """The exposure time of ``camera``'s last encoded frame: what a page watching the
+        stream shows (None before the first, or when the source gives no stamps)."""
+        with self._cv:
+            return self._shown.get(camera)
+
     def latest(self, camera: str) -> bytes | None:
         """The last JPEG of ``camera`` (None before the first)."""
         with self._cv:
@@ -107,7 +116,9 @@ class JpegEncoder:
         params = [int(cv2.IMWRITE_JPEG_QUALITY), int(self.quality)]
         t_next = time.perf_counter()
         while not self._stop.is_set():
-            frames = self._source()
+            frames, stamps = self._source(), {}
+            if isinstance(frames, tuple):
+                frames, stamps = frames
             jpeg = {}
             for c, img in frames.items():
                 ok, buf = cv2.imencode(".jpg", img, params)
@@ -115,6 +126,7 @@ class JpegEncoder:
                     jpeg[c] = buf.tobytes()
             with self._cv:
                 self._jpeg = jpeg
+                self._shown = {c: t for c, t in stamps.items() if c in jpeg}
                 self.seq += 1
                 self._cv.notify_all()
             self._rate.tick(time.perf_counter())

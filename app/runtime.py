@@ -186,7 +186,8 @@ class Console:
         self._history: deque[Telemetry] = deque(maxlen=n_hist)
         self._last: Telemetry | None = None
         self._frames: dict[str, np.ndarray] = {}
-        self.jpeg = JpegEncoder(self.latest_frames, fps=opts.camera_fps,
+        self._stamps: dict[str, float] = {}  # the frames' exposure times (bench clock)
+        self.jpeg = JpegEncoder(self._stamped_frames, fps=opts.camera_fps,
                                 quality=opts.jpeg_quality)
         self._loop_rate = RateMeter(0.5)
         self.overruns = 0
@@ -325,6 +326,7 @@ class Console:
             self._last = tel
             self._history.append(tel)
             self._frames = self.loop.last_frames
+            self._stamps = {c: f.stamp_s for c, f in self.loop.last_grab.items()}
         if self.health.ok != self._health_ok:
             self._health_ok = self.health.ok
             self._warn(self.calibration_hint() if not self._health_ok else self.health.message)
@@ -495,6 +497,11 @@ class Console:
     def latest_frames(self) -> dict[str, np.ndarray]:
         with self._lock:
             return dict(self._frames)
+
+    def _stamped_frames(self) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        """The latest frames and their exposure times, taken together (for the streams)."""
+        with self._lock:
+            return dict(self._frames), dict(self._stamps)
 
     def history(self, since_s: float | None = None) -> list[Telemetry]:
         with self._lock:
@@ -761,17 +768,19 @@ class Console:
     def _targets_json(pixels: dict[str, np.ndarray]) -> dict:
         return {c: {"u": float(p[0]), "v": float(p[1])} for c, p in pixels.items()}
 
-    def _install(self, mode: str, goals: list[Goal]) -> None:
-        """In the loop thread: replace the goals (fails if the mode changed meanwhile)."""
+    def _install(self, mode: str, goals: list[Goal], shown_s: float | None = None) -> None:
+        """In the loop thread: replace the goals (fails if the mode changed meanwhile).
+        ``shown_s``: the exposure time of the frame the page showed when they were drawn
+        (on moving tissue they are anchored there)."""
         if self.loop.config.mode != mode:
             raise CommandError(409, "the mode changed while the request was prepared")
         for g in goals:  # all checked (latched faults, zones) before anything is replaced
             self.loop.check_goal(g)
-        goals = [self.loop.anchored(g) for g in goals]  # and anchored to the tissue
+        goals = [self.loop.anchored(g, drawn_s=shown_s) for g in goals]  # to the tissue
         self.loop.clear_goals()
         self._truth_st.clear()
         for g in goals:
-            self._note_truth(g)
+            self._note_truth(g, shown_s)
             self.loop.add_goal(g)
         if not self.loop.enabled:
             self.loop.start()
@@ -790,10 +799,11 @@ class Console:
                 self.planner.check_camera(camera, mode=mode)
                 self.planner.check_in_image(camera, uv)
             return self.submit(lambda: self._correct(camera, uv))
+        shown_s = self.jpeg.shown_s(camera)  # the frame the page shows (its last JPEG)
         with self._planning():
             pixels, goal = self.planner.plan_target(camera, u, v, self.latest_frames(),
                                                     mode=mode)
-        self.submit(lambda: self._install(mode, [goal]))
+        self.submit(lambda: self._install(mode, [goal], shown_s))
         return {"targets": self._targets_json(pixels), "lead": camera}
 
     def _correct(self, camera: str, uv: np.ndarray) -> dict:
@@ -818,9 +828,10 @@ class Console:
         return {"targets": self._targets_json(now), "lead": goal.lead}
 
     # -- ground truth of the simulated bench (tests, benchmarks) ---------------------------
-    def _note_truth(self, goal: Goal) -> None:
+    def _note_truth(self, goal: Goal, shown_s: float | None = None) -> None:
         """On the simulated bench: the tissue point a point target was clicked on (the lead
-        camera's pixel, as drawn), to say where it is now (``truth`` in the state)."""
+        camera's pixel, as drawn on the frame shown at ``shown_s``, default the last), to
+        say where it is now (``truth`` in the state)."""
         sim = self.opened.sim
         if sim is None or self.opened.bench is not sim:
             return
@@ -828,10 +839,10 @@ class Console:
         inner = goal.inner if isinstance(goal, LeadGoal) else goal
         inner = inner.inner if isinstance(inner, AnchoredGoal) else inner
         if isinstance(inner, PointGoal):
-            # The point shown in the last frame (the one the goal was anchored in).
+            # The point shown in the frame the goal was anchored in.
             frame = self.loop.last_grab.get(lead)
-            st = sim.tissue_point(lead, inner.pixels[lead],
-                                  time_s=None if frame is None else frame.stamp_s)
+            t = shown_s if shown_s is not None else (None if frame is None else frame.stamp_s)
+            st = sim.tissue_point(lead, inner.pixels[lead], time_s=t)
             if st is not None:
                 self._truth_st[id(goal)] = st
 
@@ -862,10 +873,11 @@ class Console:
     def set_targets(self, camera: str, points: Sequence[Sequence[float]]) -> dict:
         """Targets visited in order (each when the one before is reached); all-or-nothing."""
         mode = self.loop.config.mode
+        shown_s = self.jpeg.shown_s(camera)
         with self._planning():
             resolved, goals = self.planner.plan_targets(camera, points, self.latest_frames(),
                                                         mode=mode)
-        self.submit(lambda: self._install(mode, goals))
+        self.submit(lambda: self._install(mode, goals, shown_s))
         return {"targets": [self._targets_json(px) for px in resolved], "lead": camera}
 
     def plan_path(self, camera: str, points: Sequence[Sequence[float]], speed_px_s: float
@@ -904,6 +916,7 @@ class Console:
     def _follow(self, camera: str, points: Sequence[Sequence[float]], speed_px_s: float, *,
                 preview: bool, speed_mm_s: float | None = None) -> dict:
         mode = self.loop.config.mode
+        shown_s = self.jpeg.shown_s(camera)  # drawn on the frame the page shows
         paths, spd = self.plan_path(camera, points, speed_px_s)
         with self._planning():
             # Tissue coordinates once, for both the mm/s goal and the answer's length_mm.
@@ -920,7 +933,7 @@ class Console:
                "paths": {c: p.round(3).tolist() for c, p in paths.items()}}
         if preview:
             return out
-        self.submit(lambda: self._install(mode, goals))
+        self.submit(lambda: self._install(mode, goals, shown_s))
         return out
 
     def start_servo(self) -> dict:
@@ -984,10 +997,11 @@ class Console:
         with self._planning():
             self.planner.check_camera(camera, mode=self.loop.config.mode)
             pts = self.planner.validate_points(camera, points, what="zone vertex")
+        shown_s = self.jpeg.shown_s(camera)  # drawn on the frame the page shows
 
         def run() -> dict:
             try:
-                return self.loop.add_zone(camera, pts).to_json()
+                return self.loop.add_zone(camera, pts, drawn_s=shown_s).to_json()
             except ValueError as exc:
                 raise CommandError(422, str(exc)) from exc
         return self.submit(run)

@@ -357,14 +357,16 @@ class ServoLoop:
         zone, i = crossing
         return zone, i, "path point" if len(pts[zone.camera]) > 1 else "target"
 
-    def anchored(self, goal: Goal, *, label: str = "target") -> Goal:
+    def anchored(self, goal: Goal, *, label: str = "target", drawn_s: float | None = None
+                 ) -> Goal:
         """``goal`` anchored to the tissue where it was drawn (with tissue tracking; as it
-        is without). SafetyError when too little texture is tracked around it."""
+        is without): on the frames exposed at ``drawn_s`` (the ones a page showed; default
+        the last). SafetyError when too little texture is tracked around it."""
         if self.tracking is None or _anchor_of(goal) is not None:
             return goal
         inner = goal.inner if isinstance(goal, LeadGoal) else goal
         try:
-            anchor = self.tracking.anchor(goal_pixels(inner), label=label)
+            anchor = self.tracking.anchor(goal_pixels(inner), label=label, at_s=drawn_s)
         except AnchorError as exc:
             raise SafetyError(f"cannot anchor the {exc}") from None
         wrapped = AnchoredGoal(inner, anchor)
@@ -516,8 +518,10 @@ class ServoLoop:
         self.bench.driver.command_angles(self.last_tracked_rad)
         return self.last_tracked_rad.copy()
 
-    def add_zone(self, camera: str, points_px: Iterable[Iterable[float]]) -> NoFireZone:
-        """A no-fire zone drawn on ``camera``'s image (a camera of the mode)."""
+    def add_zone(self, camera: str, points_px: Iterable[Iterable[float]], *,
+                 drawn_s: float | None = None) -> NoFireZone:
+        """A no-fire zone drawn on ``camera``'s image (a camera of the mode); with tissue
+        tracking, anchored on the frame exposed at ``drawn_s`` (default the last)."""
         if camera not in self.config.cameras:
             raise ValueError(f"camera {camera!r} is not used in {self.config.mode} mode: a "
                              "zone drawn there could not be enforced")
@@ -528,7 +532,7 @@ class ServoLoop:
         polygon = check_polygon(points_px)
         closed = np.vstack([polygon, polygon[:1]])
         try:
-            anchor = self.tracking.anchor({camera: closed}, label="no-fire zone")
+            anchor = self.tracking.anchor({camera: closed}, label="no-fire zone", at_s=drawn_s)
         except AnchorError as exc:
             raise SafetyError(f"cannot anchor the {exc}") from None
         zone = self.zones.add(camera, polygon)

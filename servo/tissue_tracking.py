@@ -27,6 +27,7 @@ last frames, makes anchors on them and follows the anchors in use into each new 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
@@ -357,7 +358,8 @@ class TissueTracker:
     """
 
     def __init__(self, cameras: tuple[str, ...], config: TrackingConfig | None = None, *,
-                 threaded: bool = False, F_left_right: np.ndarray | None = None) -> None:
+                 threaded: bool = False, F_left_right: np.ndarray | None = None,
+                 history: int = 40) -> None:
         self.config = config or TrackingConfig()
         # p_right^T F p_left = 0 (pixels): the stereo check of anchors drawn in both images.
         self.F_left_right = None if F_left_right is None else np.asarray(F_left_right, float)
@@ -368,7 +370,10 @@ class TissueTracker:
         self.skipped = 0  # frames not tracked: the thread was still on the one before
         self._frame_s: dict[str, float] = {}
         self._last: dict[str, tuple[np.ndarray, float]] = {}  # camera -> (image, t_s)
-        self._reference: dict[str, tuple[int, np.ndarray]] = {}  # band-passed, by frame id
+        # The last frames (and spots) for anchors drawn on a frame a page showed a moment
+        # ago: 40 frame sets, 0.4 s at 100 frames/s.
+        self._history: deque[tuple[dict, dict]] = deque(maxlen=history)
+        self._reference: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # frame, band-passed
         self._spots: dict[str, np.ndarray | None] = {}
         self.last_update_s = 0.0  # compute time of the last update (s)
 
@@ -394,6 +399,7 @@ class TissueTracker:
             self._frame_s[c] = float(t_s[c])
         self._spots = spots = {c: spots_px.get(c) for c in self._cameras}
         frames = dict(self._last)
+        self._history.append((frames, spots))
         if not self.threaded:
             self._follow(frames, spots, list(anchors))
             return
@@ -474,28 +480,40 @@ class TissueTracker:
         now = {c: anchor.map(c, d[c]) for c in ("left", "right")}
         return float(np.abs(self._epipolar_distances(anchor, now) - anchor._epipolar0).max())
 
-    def anchor(self, drawn_px: Mapping[str, np.ndarray], *, label: str = "target") -> Anchor:
-        """Anchor points drawn on the last frames (per camera (N, 2) or (2,) px) to the
-        tissue around them. Raises :class:`AnchorError` when no frame has come yet or too
-        little texture is there (the features within ``radius_px``, or twice that when
-        those are too few)."""
+    def _frames_at(self, at_s: float | None) -> tuple[dict, dict]:
+        """The frame set (and spots) exposed at ``at_s`` (the last one at or before it, in
+        the history), the last one by default or when it is older than the history."""
+        if at_s is not None:
+            for frames, spots in reversed(self._history):
+                if all(t <= at_s + 1e-9 for _, t in frames.values()):
+                    return frames, spots
+        return self._last, self._spots
+
+    def anchor(self, drawn_px: Mapping[str, np.ndarray], *, label: str = "target",
+               at_s: float | None = None) -> Anchor:
+        """Anchor points drawn on the frames exposed at ``at_s`` (default the last ones;
+        a page's click is drawn on the frame it showed, a moment older) (per camera (N, 2)
+        or (2,) px) to the tissue around them. Raises :class:`AnchorError` when no frame
+        has come yet or too little texture is there (the features within ``radius_px``,
+        or twice that when those are too few)."""
         c_ = self.config
         parts = {}
+        frames, spots = self._frames_at(at_s)
         for c, pts in drawn_px.items():
             if c not in self._cameras:
                 raise AnchorError(f"camera {c!r} is not tracked")
-            if c not in self._last:
+            if c not in frames:
                 raise AnchorError("no camera frame tracked yet")
-            image, t = self._last[c]
+            image, t = frames[c]
             grey = to_grey(image)
             ref = self._reference.get(c)
-            if ref is None or ref[0] != id(image):
-                ref = (id(image), band_pass(grey))
+            if ref is None or ref[0] is not image:  # anchors drawn on one frame share it
+                ref = (image, band_pass(grey))
                 self._reference[c] = ref
             x = np.asarray(pts, float).reshape(-1, 2)
             for radius in (c_.radius_px, 2 * c_.radius_px):
                 cfg = replace(c_, radius_px=radius)
-                tr = ImageTracker(grey, x, t, spot_px=self._spots.get(c), config=cfg,
+                tr = ImageTracker(grey, x, t, spot_px=spots.get(c), config=cfg,
                                   reference=ref[1])
                 if len(tr.ref_pts) >= 2 * c_.min_inliers:
                     break

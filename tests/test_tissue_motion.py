@@ -47,6 +47,11 @@ def test_presets_have_the_asked_amplitudes_and_frequencies():
     assert tissue_motion("none") is None
     both = tissue_motion("all")
     assert both.breathing_mm == 2.0 and both.pulse_mm == 0.2 and both.bend_mm > 0
+    drift = TissueMotion(drift_mm_s=0.05)  # slow, back and forth over 40 s
+    assert np.allclose(drift.offset_stn_mm(0.0), 0.0)
+    assert np.linalg.norm(drift.offset_stn_mm(5.0)) == pytest.approx(0.25, abs=1e-9)
+    assert np.linalg.norm(drift.offset_stn_mm(10.0)) == pytest.approx(0.5, abs=1e-9)
+    assert np.linalg.norm(drift.offset_stn_mm(20.0)) == pytest.approx(0.0, abs=1e-9)
 
 
 @pytest.mark.parametrize("kwargs, word", [
@@ -347,3 +352,37 @@ def test_a_path_drawn_on_moving_tissue_is_followed_on_the_tissue():
         cross.append(distance_to_polyline_px(path_st, spot_st))
     cross = np.array(cross[50:])  # from 0.1 s on: the start's transient
     assert len(cross) > 400 and cross.mean() < 0.1, (len(cross), cross.mean(), cross.max())
+
+
+def test_a_point_drawn_on_an_older_frame_is_anchored_where_it_was_then():
+    """A page shows a frame 50-100 ms old when the surgeon clicks: the click names the
+    tissue point of that frame, which has moved since (here 0.2 s: several pixels)."""
+    bench = _moving_bench()
+    bench.laser_on = False
+    tracker = TissueTracker(("left",))
+    anchors = []
+    stamps = []
+
+    def feed():
+        fr = bench.cameras.grab()
+        tracker.update({"left": fr["left"].image}, {"left": fr["left"].stamp_s}, {},
+                       anchors=anchors)
+        stamps.append(fr["left"].stamp_s)
+
+    for _ in range(90):  # 0.9 s: breathing at its fastest around t = 0 and 2 s
+        for _ in range(5):
+            bench.advance(PERIOD_S)
+        feed()
+    shown = stamps[-21]  # 0.2 s before the last frame
+    st = bench.tissue_point("left", (320.0, 250.0), time_s=shown)
+    drawn = _project(bench, "left", bench.rig.tissue.material2world_mm(st, shown)[0])
+    now = _project(bench, "left", bench.tissue_point_mm(st))
+    assert np.hypot(*(now - drawn)) > 3.0  # it moved meanwhile
+    anchor = tracker.anchor({"left": drawn}, at_s=shown)
+    anchors.append(anchor)
+    for _ in range(50):
+        for _ in range(5):
+            bench.advance(PERIOD_S)
+        feed()
+        truth = _project(bench, "left", bench.tissue_point_mm(st))
+        assert anchor.ok and np.hypot(*(anchor.map("left", drawn) - truth)) < 0.3

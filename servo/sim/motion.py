@@ -93,7 +93,7 @@ class TissueMotion:
             d += self.pulse_mm * (2 * c**4 - 1) * _unit(self.pulse_dir)
         if self.drift_mm_s:
             p = self.drift_period_s
-            tri = abs(((t_s / p) % 1.0) * 2 - 1) * 2 - 1  # -1 .. 1 over one period
+            tri = abs((((t_s + p / 4) / p) % 1.0) * 2 - 1) * 2 - 1  # 0 at t = 0, -1 .. 1
             d += self.drift_mm_s * p / 4 * -tri * _unit(self.drift_dir)
         return d
 
@@ -107,11 +107,12 @@ class TissueMotion:
 
 
 def tissue_motion(preset: MotionPreset | str, *, breathing_mm: float = 2.0,
-                  pulse_mm: float = 0.2, drift_mm_s: float = 0.0,
+                  pulse_mm: float = 0.2, drift_mm_s: float = 0.05,
                   bend_mm: float | None = None) -> TissueMotion | None:
     """The motion of a ``--tissue-motion`` preset: ``"none"`` (None), ``"breathing"``
-    (breathing and its bending), ``"pulse"`` (pulsation), ``"all"`` (both, and
-    ``drift_mm_s``). ``bend_mm`` defaults to 10 % of ``breathing_mm``."""
+    (breathing and its bending), ``"pulse"`` (pulsation), ``"all"`` (both, and a slow
+    drift of ``drift_mm_s``, back and forth over 40 s: 0.5 mm each way by default).
+    ``bend_mm`` defaults to 10 % of ``breathing_mm``."""
     if preset not in MOTION_PRESETS:
         raise ValueError(f"tissue motion must be one of {list(MOTION_PRESETS)}, got {preset!r}")
     if preset == "none":

@@ -48,6 +48,7 @@ RMS_ERR_MM = 0.05  # ... and RMS
 MIN_TARGET_TRAVEL_PX = 10.0  # the target must move more than this (left image)
 MARKER_SAMPLE_MS = 200  # the page's target marker is located about every 200 ms
 MARKER_VS_TELEMETRY_PX = 1.0  # drawn marker vs the telemetry it was drawn from
+MIN_SETTLED_MARKERS = 8  # overlay samples judged after convergence
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +160,17 @@ def test_spot_follows_breathing_tissue(page, server: ConsoleServer, artifacts_di
             "warnings": s["warnings"], "faults": [f["code"] for f in s["faults"]],
         })
         time.sleep(max(0.0, SAMPLE_S - (time.monotonic() - now)))
+    # The page's overlay is sampled in its animation frames, which a page busy with the
+    # software-rendered 3D view gets few of (issue 8): wait, within the wall limit, for
+    # enough of them after convergence (the state samples above are not extended).
+    settle_wall_ms = next((x["t"] for x in samples if x["t_sim"] >= SETTLE_S), 0.0) * 1e3
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        so_far = page.evaluate("window.__markerSamples.slice()")
+        if sum(m["t"] - t_click_page_ms >= settle_wall_ms and m["n"] > 0
+               for m in so_far) >= MIN_SETTLED_MARKERS:
+            break
+        time.sleep(0.5)
     markers = page.evaluate(STOP_MARKER_SAMPLER)
     (artifacts_dir / "tissue_motion_samples.json").write_text(
         json.dumps({"state": samples, "marker": markers}, indent=1))
@@ -202,9 +214,9 @@ def test_spot_follows_breathing_tissue(page, server: ConsoleServer, artifacts_di
     assert len(found) >= 0.8 * len(markers) > 0, \
         f"the target marker was found in {len(found)} of {len(markers)} overlay samples"
     drawn_travel = _extent([(m["u"], m["v"]) for m in found])
-    settle_wall_ms = judged[0]["t"] * 1e3  # when SETTLE_S of simulated time had passed
     settled = [m for m in found if m["t"] - t_click_page_ms >= settle_wall_ms]
-    assert len(settled) >= 5, f"only {len(settled)} overlay samples after convergence"
+    assert len(settled) >= MIN_SETTLED_MARKERS, \
+        f"only {len(settled)} overlay samples after convergence (of {len(markers)})"
     off = sorted(dist((m["u"], m["v"]), m["tel"]) for m in settled)
     print(f"[tissue motion] page marker: {len(found)} samples, travelled {drawn_travel:.1f} "
           f"px; after {SETTLE_S:.0f} s off the telemetry's target by max {off[-1]:.2f} px "
