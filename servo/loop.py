@@ -57,7 +57,7 @@ from .goals import (
 from .mirror import TipTiltGeometry
 from .safety import FireConditions, LaserInterlock, LaserState, SafetyConfig, SafetyError
 from .tissue_tracking import Anchor, AnchoredGoal, AnchorError, TissueTracker
-from .zones import NoFireZone, ZoneSet
+from .zones import NoFireZone, ZoneSet, check_polygon
 
 __all__ = ["Bench", "LoopConfig", "ServoLoop", "ServoState", "Telemetry"]
 
@@ -527,8 +527,6 @@ class ServoLoop:
                              "zone drawn there could not be enforced")
         if self.tracking is None:
             return self.zones.add(camera, points_px)
-        from .zones import check_polygon
-
         polygon = check_polygon(points_px)
         closed = np.vstack([polygon, polygon[:1]])
         try:

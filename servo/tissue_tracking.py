@@ -384,7 +384,7 @@ class TissueTracker:
     def update(self, images: Mapping[str, np.ndarray], t_s: Mapping[str, float],
                spots_px: Mapping[str, np.ndarray | None], *,
                anchors: list[Anchor] | tuple[Anchor, ...] = ()) -> None:
-        """A new frame per camera (BGR or grey uint8, kept: copied), exposed at ``t_s``,
+        """A new frame per camera (BGR or grey uint8, kept), exposed at ``t_s``,
         with the spot seen in it; ``anchors`` (those in use) followed into it and refit.
         Anchors left out keep their last map: brought back into use later, they are
         searched for again.
@@ -395,7 +395,9 @@ class TissueTracker:
         still busy is not tracked (``skipped``). An exception in the thread is raised here,
         at the next call."""
         for c in self._cameras:
-            self._last[c] = (images[c].copy(), float(t_s[c]))
+            # Kept, not copied: a frame, once grabbed, is not written again (the loop, the
+            # streams and the recorder hold it too).
+            self._last[c] = (images[c], float(t_s[c]))
             self._frame_s[c] = float(t_s[c])
         self._spots = spots = {c: spots_px.get(c) for c in self._cameras}
         frames = dict(self._last)

@@ -183,7 +183,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     modes = ("stereo",) if args.quick else ("stereo", "mono")
     out: dict = {"motion": {"preset": args.motion, "breathing_mm": motion.breathing_mm,
                             "breathing_hz": motion.breathing_hz, "pulse_mm": motion.pulse_mm,
-                            "pulse_hz": motion.pulse_hz, "bend_mm": motion.bend_mm},
+                            "pulse_hz": motion.pulse_hz, "bend_mm": motion.bend_mm,
+                            "drift_mm_s": motion.drift_mm_s},
                  "camera_fps": 100.0, "period_s": PERIOD_S, "seconds": seconds,
                  "target": {}, "path": {}}
     tracking_s: list[float] = []
