@@ -20,8 +20,9 @@ tissue is tracked by its texture, and whatever the surgeon drew is *anchored* to
   drawn again;
 - :class:`AnchoredGoal`: any goal (:mod:`servo.goals`) whose pixels move with an anchor.
 
-Everything is pure NumPy/OpenCV, in the caller's thread; :class:`TissueTracker` keeps the
-last frames, makes anchors on them and follows the anchors in use into each new frame set.
+Everything is pure NumPy/OpenCV; :class:`TissueTracker` keeps the last frames (0.4 s of
+them: a click is anchored on the frame the page showed), makes anchors on them and follows
+the anchors in use into each new frame set, in the caller's thread or in one of its own.
 """
 
 from __future__ import annotations

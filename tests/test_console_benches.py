@@ -32,7 +32,7 @@ def emulated_console(tmp_path):
     log = (tmp_path / "console.log").open("w")
     proc = subprocess.Popen(
         [sys.executable, "-m", "app", "--bench", "benches/emulated-basler.toml",
-         "--no-viser", "--port", str(port), "--token", token, "--db", str(db)],
+         "--no-viser", "--port", str(port), f"--token={token}", "--db", str(db)],
         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     t_end = time.monotonic() + 120

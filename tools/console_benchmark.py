@@ -56,7 +56,7 @@ def _mjpeg_fps(base: str, token: str, camera: str, seconds: float, out: dict) ->
 def run(seconds: float = 5.0, *, viser: bool = False, record: bool = True) -> dict:
     port = free_port()
     token = secrets.token_urlsafe(12)
-    cmd = [sys.executable, "-m", "app", "--port", str(port), "--token", token]
+    cmd = [sys.executable, "-m", "app", "--port", str(port), f"--token={token}"]
     cmd += ["--viser-port", str(free_port())] if viser else ["--no-viser"]
     tmp = tempfile.TemporaryDirectory(prefix="laser-bench-")  # never the user's sessions
     cmd += ["--db", str(Path(tmp.name) / "bench.sqlite")] if record else ["--no-record"]

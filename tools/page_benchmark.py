@@ -122,7 +122,7 @@ def run(seconds: float = 20.0, *, busy_levels: Sequence[int] = (0, 1),
     port, vport = free_port(), free_port()
     token = secrets.token_urlsafe(12)
     tmp = tempfile.TemporaryDirectory(prefix="laser-page-bench-")
-    cmd = [sys.executable, "-m", "app", "--port", str(port), "--token", token,
+    cmd = [sys.executable, "-m", "app", "--port", str(port), f"--token={token}",
            "--db", str(Path(tmp.name) / "bench.sqlite")]
     cmd += ["--viser-port", str(vport)] if viser else ["--no-viser"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL,
