@@ -66,7 +66,7 @@ class TrackingConfig:
     min_grey : darker pixels are not tissue (the endoscope's housing, beyond the fold).
     """
 
-    max_features: int = 80
+    max_features: int = 48
     quality: float = 0.01
     min_distance_px: float = 6.0
     win_px: int = 21
@@ -173,22 +173,35 @@ class ImageTracker:
         return dict(winSize=(c.win_px, c.win_px), maxLevel=levels,
                     criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.01))
 
-    def update(self, image: np.ndarray, t_s: float, *, spot_px: np.ndarray | None = None
-               ) -> None:
+    def update(self, image: np.ndarray, t_s: float, *, spot_px: np.ndarray | None = None,
+               predicted: np.ndarray | None = None) -> None:
         """Follow the features into ``image`` (grey or BGR uint8, the frame exposed at
-        ``t_s``; only the part around them is converted)."""
+        ``t_s``; only the part around them is converted). ``predicted``: the affine map
+        (2, 3) reference -> this frame expected from the anchor's motion, for the features
+        not tracked in the last frame (near the spot, hidden)."""
         if image.shape[:2] != self.reference.shape:
             raise ValueError(f"frame is {image.shape[:2]}, the reference "
                              f"{self.reference.shape}")
+        was_good = self.good
         self.good = np.zeros(len(self.ref_pts), bool)
         self.last = image
         if len(self.ref_pts):
             dt = t_s - self._seen_s
             guess = self.pts + self.vel * np.clip(dt, 0.0, 0.05)[:, None]
+            if predicted is not None and not was_good.all():
+                # Not seen last frame: where the anchor's motion has carried them (their own
+                # last position may be far behind, and would widen the crop).
+                guess[~was_good] = _affine_apply(predicted, self.ref_pts[~was_good])
+            idx = np.arange(len(self.ref_pts))
+            if spot_px is not None:  # those under the spot are not used: not tracked either
+                far = np.linalg.norm(guess - np.asarray(spot_px, float), axis=1) \
+                    > self.config.spot_mask_px
+                idx, guess = idx[far], guess[far]
             # Predicted from each feature's last velocity (well under a pixel off at 100
             # frames/s): no pyramid; one that slips is searched again with it (recover).
-            self._track(image, np.arange(len(self.ref_pts)), guess.astype(np.float32), t_s,
-                        spot_px, levels=0, margin_px=12)
+            if len(idx):
+                self._track(image, idx, guess.astype(np.float32), t_s, spot_px, levels=0,
+                            margin_px=12)
         self.t_s = float(t_s)
 
     def recover(self, *, spot_px: np.ndarray | None = None) -> None:
@@ -430,7 +443,9 @@ class TissueTracker:
         for a in anchors:
             for c, part in a._parts.items():
                 image, t = frames[c]
-                part.tracker.update(image, t, spot_px=spots.get(c))
+                A, A_dot, t_fit = part.fit
+                part.tracker.update(image, t, spot_px=spots.get(c),
+                                    predicted=A + A_dot * max(0.0, t - t_fit))
             self._refit(a)
             if not a.ok:  # hidden for a while, or moved faster than predicted: search wider
                 for c, part in a._parts.items():

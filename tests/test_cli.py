@@ -135,7 +135,7 @@ def test_motion_benchmark_prints_json():
     assert held["untracked"]["max_mm"] > 1.0  # the motion itself
     assert b["path"]["stereo"]["mean_mm"] < 0.1
     assert b["zones"]["emitting_periods"] > 0 and b["zones"]["emissions_inside_zone"] == 0
-    assert b["tracking_ms"]["n"] > 100
+    assert b["tracking_ms"]["stereo"]["n"] > 100
 
 
 @pytest.mark.parametrize("argv, words", [

@@ -14,8 +14,9 @@ measured is the method, not this machine's scheduling):
 - ``zones``: a no-fire zone beside an emitting target: periods emitted, how many of them
   with the beam inside the zone on the tissue (must be 0), and how far the zone's polygon
   was from its tissue (px);
-- ``tracking_ms``: the tissue tracking's time per new frame pair (wall clock, this
-  machine), and ``render_ms`` the simulated cameras' per-frame rendering.
+- ``tracking_ms``: the tissue tracking's time per new frame set (a pair in stereo) of the
+  held target (wall clock, this machine), and ``render_ms`` the simulated cameras'
+  per-frame rendering.
 """
 
 from __future__ import annotations
@@ -187,16 +188,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                             "drift_mm_s": motion.drift_mm_s},
                  "camera_fps": 100.0, "period_s": PERIOD_S, "seconds": seconds,
                  "target": {}, "path": {}}
-    tracking_s: list[float] = []
+    out["tracking_ms"] = {}
     for mode in modes:
         tracked, run = _hold(motion, mode, seconds, tracking=True)
-        tracking_s += run.tracking_s
+        out["tracking_ms"][mode] = _stats_ms(run.tracking_s)  # per frame set (pair)
         out["target"][mode] = {"tracked": tracked}
         if mode == "stereo":
             out["target"][mode]["untracked"] = _hold(motion, mode, seconds, tracking=False)[0]
         out["path"][mode] = _path(motion, mode)
     out["zones"] = _zones(motion, seconds)
-    out["tracking_ms"] = _stats_ms(tracking_s)
     out["render_ms"] = _render_ms(motion)
     print(json.dumps(out, allow_nan=False))
     return 0
