@@ -9,6 +9,7 @@ import signal
 import threading
 import time
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -163,3 +164,19 @@ def test_stop_puts_the_laser_in_standby_and_ends_the_process(rc):
     assert rc.dead is None  # a requested stop is not a fault
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
+
+
+def test_the_loop_process_runs_a_moving_bench_with_tissue_tracking():
+    rc = RemoteConsole(LoopProcessSpec(ConsoleOptions(), bench="sim",
+                                       sim={"tissue_motion": "breathing"})).start()
+    try:
+        wait_for(lambda: rc.state()["loop_hz"] > 0, timeout_s=20, what="the loop stepping")
+        assert rc.state()["tissue_tracking"] is True
+        rc.set_target("left", 300.0, 260.0)
+        st = wait_for(lambda: (s := rc.state())["servo"] == "converged" and s,
+                      timeout_s=30, what="convergence on the breathing tissue")
+        tr = st["truth"]
+        assert np.linalg.norm(np.subtract(tr["target_mm"], tr["spot_mm"])) < 0.15
+        assert st["anchors"] and st["anchors"][0]["ok"]
+    finally:
+        rc.stop()
