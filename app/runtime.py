@@ -42,14 +42,14 @@ from servo.assemble import OpenedBench, sim_bench
 from servo.calhealth import CalibrationHealth
 from servo.calibration import Calibration
 from servo.dose import DoseTracker, SpotModel, fluence_overlay_rgba, save_fluence
-from servo.goals import Goal, LeadGoal, PathGoal, PointGoal
+from servo.goals import Goal, LeadGoal, PathGoal, PointGoal, unwrap_goal
 from servo.imagestore import ImageRecorder
 from servo.loop import LoopConfig, ServoLoop, Telemetry
 from servo.planning import PlanningError, PlanningOptions, TargetPlanner
 from servo.recording import SessionRecorder
 from servo.safety import SafetyConfig, SafetyError
 from servo.timing import MirrorLimits, image_gain_px_per_rad
-from servo.tissue_tracking import AnchoredGoal, TissueTracker
+from servo.tissue_tracking import TissueTracker
 
 from .frames import JpegEncoder, RateMeter
 from .heartbeats import HeartbeatMonitor
@@ -531,9 +531,9 @@ class Console:
         has carried it (per camera, pixels to 0.1 px), when it is anchored to moving
         tissue; None otherwise (the page then draws the path as planned)."""
         for goal in self.loop.goals():
-            holder = goal.inner if isinstance(goal, LeadGoal) else goal
-            if isinstance(holder, AnchoredGoal) and isinstance(holder.inner, PathGoal):
-                now = holder.map_pixels(holder.inner.paths)
+            path, anchored = unwrap_goal(goal)
+            if anchored is not None and isinstance(path, PathGoal):
+                now = anchored.map_pixels(path.paths)
                 return {c: np.round(p, 1).tolist() for c, p in now.items()}
         return None
 
@@ -810,21 +810,22 @@ class Console:
         goal = self.loop.goal
         if self.loop.config.mode != "stereo":
             raise CommandError(409, "corrections apply to the matched target in stereo mode")
-        holder = goal.inner if isinstance(goal, LeadGoal) else None
-        anchor = holder.anchor if isinstance(holder, AnchoredGoal) else None
-        point = holder.inner if anchor is not None else holder
-        if holder is None or goal.follower != camera or not isinstance(point, PointGoal):
+        if not isinstance(goal, LeadGoal) or goal.follower != camera:
             raise CommandError(409, f"no matched target in the {camera} image to correct")
+        point, anchored = unwrap_goal(goal)
+        if not isinstance(point, PointGoal):
+            raise CommandError(409, f"no matched target in the {camera} image to correct")
+        anchor = None if anchored is None else anchored.anchor
         now = {c: (p if anchor is None else anchor.map(c, p)) for c, p in point.pixels.items()}
         now[camera] = uv
         with self._planning():
             self.planner.check_reachable(now, label="corrected target")
         drawn = dict(point.pixels)
         drawn[camera] = uv if anchor is None else anchor.unmap(camera, uv)
-        if anchor is None:
+        if anchored is None:
             goal.inner = PointGoal(drawn)
         else:
-            holder.inner = PointGoal(drawn)
+            anchored.inner = PointGoal(drawn)
         return {"targets": self._targets_json(now), "lead": goal.lead}
 
     # -- ground truth of the simulated bench (tests, benchmarks) ---------------------------
@@ -836,8 +837,7 @@ class Console:
         if sim is None or self.opened.bench is not sim:
             return
         lead = goal.lead if isinstance(goal, LeadGoal) else self.loop.config.cameras[0]
-        inner = goal.inner if isinstance(goal, LeadGoal) else goal
-        inner = inner.inner if isinstance(inner, AnchoredGoal) else inner
+        inner = unwrap_goal(goal)[0]
         if isinstance(inner, PointGoal):
             # The point shown in the frame the goal was anchored in.
             frame = self.loop.last_grab.get(lead)

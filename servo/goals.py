@@ -23,7 +23,7 @@ from .timing import DEFAULT_MAX_RATE_RAD_S, MirrorLimits, SpeedProfile
 DEFAULT_PX_PER_RAD = 1470.0
 
 __all__ = ["DEFAULT_PX_PER_RAD", "Goal", "LeadGoal", "PathGoal", "PointGoal", "desired_velocity",
-           "goal_pixels", "resample_polyline", "tracking_error_px"]
+           "goal_pixels", "resample_polyline", "tracking_error_px", "unwrap_goal"]
 
 
 class Goal(Protocol):
@@ -304,7 +304,7 @@ class LeadGoal:
         return self.inner.finished(t_rel_s)
 
 
-def _unwrap(goal: Goal):
+def unwrap_goal(goal: Goal):
     """The point or path goal inside a :class:`LeadGoal` and an anchor
     (:class:`servo.tissue_tracking.AnchoredGoal`), and the anchored goal (or None)."""
     inner = goal.inner if isinstance(goal, LeadGoal) else goal
@@ -316,7 +316,7 @@ def goal_pixels(goal: Goal) -> dict[str, np.ndarray]:
     """Every pixel a goal may ask for, per camera: (N, 2) (a point: N = 1; a path: its
     vertices), where they are now for a goal anchored to moving tissue. For no-fire-zone
     checks."""
-    inner, anchored = _unwrap(goal)
+    inner, anchored = unwrap_goal(goal)
     if isinstance(inner, PathGoal):
         out = dict(inner.paths)
     elif isinstance(inner, PointGoal):
@@ -331,7 +331,7 @@ def tracking_error_px(goal: Goal, t_rel_s: float, spots: dict[str, np.ndarray],
     """How far the spot is from where the goal wants it, per camera (px): the distance to
     the desired pixel for a point (and at a path's end), to the path itself while a path is
     being followed (the fire tolerance is then about the path, not the moving point)."""
-    inner, anchored = _unwrap(goal)
+    inner, anchored = unwrap_goal(goal)
     if isinstance(inner, PathGoal) and not inner.finished(t_rel_s):
         paths = inner.paths if anchored is None else anchored.map_pixels(inner.paths)
         return {c: distance_to_polyline_px(paths[c], spots[c]) for c in desired}

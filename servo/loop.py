@@ -53,6 +53,7 @@ from .goals import (
     desired_velocity,
     goal_pixels,
     tracking_error_px,
+    unwrap_goal,
 )
 from .mirror import TipTiltGeometry
 from .safety import FireConditions, LaserInterlock, LaserState, SafetyConfig, SafetyError
@@ -74,10 +75,8 @@ HEALTH_STILL_RAD_S = 0.02
 
 def _anchor_of(goal) -> Anchor | None:
     """The anchor of a goal anchored to the tissue (itself, or inside a LeadGoal)."""
-    for g in (goal, getattr(goal, "inner", None)):
-        if isinstance(g, AnchoredGoal):
-            return g.anchor
-    return None
+    anchored = unwrap_goal(goal)[1]
+    return None if anchored is None else anchored.anchor
 
 
 def _finite(*values) -> bool:
