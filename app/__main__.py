@@ -34,6 +34,7 @@ from servo.bringup import check_bench
 from servo.dose import SpotModel
 from servo.geometry import transform_points
 from servo.recording import default_db_path
+from servo.sim.motion import MOTION_PRESETS
 
 from .api import DEFAULT_HOSTS, create_app
 from .loop_process import LoopProcessError, LoopProcessSpec, RemoteConsole
@@ -81,7 +82,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                          "(default 1000 ms; a late step latches loop_overrun from 100 ms)")
     ap.add_argument("--specular", action="store_true",
                     help="render specular highlights on the simulated tissue (--bench sim)")
-    ap.add_argument("--tissue-motion", choices=["none", "breathing", "pulse", "all"],
+    ap.add_argument("--tissue-motion", choices=list(MOTION_PRESETS),
                     default="none",
                     help="physiological motion of the simulated tissue (--bench sim): "
                          "breathing 0.25 Hz, pulsation 1.2 Hz, or both (default none)")

@@ -14,6 +14,8 @@ from app.api import create_app
 from app.runtime import Console, ConsoleOptions
 from servo.assemble import sim_bench
 
+from ._waits import api_state, wait_api_state
+
 TOKEN = "test-token-123"
 H = {"Authorization": f"Bearer {TOKEN}", "X-Client-Id": "tester"}
 
@@ -33,19 +35,11 @@ def client(console):
 
 
 def _state(client):
-    r = client.get("/api/state", headers=H)
-    assert r.status_code == 200
-    return r.json()
+    return api_state(client, H)
 
 
 def _wait(client, pred, timeout_s=20.0):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout_s:
-        s = _state(client)
-        if pred(s):
-            return s
-        time.sleep(0.05)
-    raise AssertionError(f"condition not met in {timeout_s} s; last state {s}")
+    return wait_api_state(client, pred, headers=H, timeout_s=timeout_s)
 
 
 def test_state_says_tracking_is_on_and_gives_the_truth(client):
