@@ -547,16 +547,12 @@ class ServoLoop:
             camera = next(iter(anchor.cameras))
             self.zones.move(zid, anchor.map(camera, drawn))
 
-    def _anchors_in_use(self) -> list[Anchor]:
-        """Followed in every frame: the current goal's, the next one's, the zones'. Goals
-        further down the queue are searched for again when their turn comes."""
+    def anchors(self) -> list[Anchor]:
+        """The anchors in use, followed in every frame: the current goal's, the next one's,
+        the zones'. Goals further down the queue are searched for again when their turn
+        comes (until then they are not followed, and do not count as lost)."""
         near = [a for g in self.goals()[:2] if (a := _anchor_of(g)) is not None]
         return near + [a for a, _ in self._zone_anchors.values()]
-
-    def anchors(self) -> list[Anchor]:
-        """The anchors in use: the current and queued goals', the zones'."""
-        out = [a for g in self.goals() if (a := _anchor_of(g)) is not None]
-        return out + [a for a, _ in self._zone_anchors.values()]
 
     # -- the loop ---------------------------------------------------------------------------
     def _sense(self) -> dict[str, Spot | None | np.ndarray]:
@@ -763,7 +759,7 @@ class ServoLoop:
         try:
             self.tracking.update({c: grab[c].image for c in cams},
                                  {c: grab[c].stamp_s for c in cams}, {c: uv.get(c) for c in cams},
-                                 anchors=self._anchors_in_use())
+                                 anchors=self.anchors())
             self._move_zones()
         except Exception as exc:  # a tracking failure is a fault, not a crash
             found.append(("internal_error", f"tissue tracking failed: {exc}"))

@@ -295,19 +295,24 @@ class Anchor:
     """Points drawn on the tissue (per camera (N, 2) pixels of the frame they were drawn
     on) that move with it. Made by :meth:`TissueTracker.anchor`.
 
-    ``ok`` is False while it is lost (``reason`` says why); its maps then keep their last
-    good values (and no velocity), so what uses it stands still rather than jumping.
+    ``ok`` is False while it is lost (``reason`` says why), or while its last fit is more
+    than ``max_lag_s`` behind the newest frame (a tracking thread starved of CPU: the
+    extrapolation of a fit is good for a few frames, not for a breath); its maps then keep
+    their last good values (and no velocity), so what uses it stands still rather than
+    jumping or running on.
     """
 
     def __init__(self, parts: dict[str, _CameraAnchor], label: str,
                  frame_s: Mapping[str, float] | None = None,
-                 drawn: Mapping[str, np.ndarray] | None = None) -> None:
+                 drawn: Mapping[str, np.ndarray] | None = None, *,
+                 max_lag_s: float = 0.05) -> None:
         self._parts = parts
         self._drawn = dict(drawn or {})  # camera -> (N, 2) the drawn points
         self._epipolar0: np.ndarray | None = None  # their epipolar distances when drawn
         self.label = label
-        self.ok = True
-        self.reason = ""
+        self.max_lag_s = max_lag_s
+        self.tracked = True  # the last fit held (set by the tracker)
+        self.lost_reason = ""  # why it did not
         # The last frame's exposure time per camera (the tracker's): the maps are given
         # there, extrapolated from the last fit when the tracking runs a frame behind.
         self._frame_s = frame_s if frame_s is not None else {}
@@ -316,11 +321,31 @@ class Anchor:
     def cameras(self) -> tuple[str, ...]:
         return tuple(self._parts)
 
+    def lag_s(self) -> float:
+        """How far (s, camera clock) the last fit is behind the newest frame."""
+        return max((self._frame_s.get(c, p.fit[2]) - p.fit[2] for c, p in self._parts.items()),
+                   default=0.0)
+
+    @property
+    def ok(self) -> bool:
+        return self.tracked and self.lag_s() <= self.max_lag_s
+
+    @property
+    def reason(self) -> str:
+        if not self.tracked:
+            return self.lost_reason
+        lag = self.lag_s()
+        if lag > self.max_lag_s:
+            return (f"{self.label}: tissue tracking {lag * 1e3:.0f} ms behind the camera "
+                    f"(more than {self.max_lag_s * 1e3:.0f} ms)")
+        return ""
+
     def _A(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
         A, A_dot, t = self._parts[camera].fit
-        if not self.ok:
+        if not self.tracked:
             return A, np.zeros((2, 3))
-        dt = self._frame_s.get(camera, t) - t
+        # Extrapolated to the newest frame, at most max_lag_s (beyond it: not ok, held).
+        dt = min(self._frame_s.get(camera, t) - t, self.max_lag_s)
         return (A + A_dot * dt if dt > 0 else A), A_dot
 
     def map(self, camera: str, drawn_px: np.ndarray) -> np.ndarray:
@@ -447,7 +472,7 @@ class TissueTracker:
                 part.tracker.update(image, t, spot_px=spots.get(c),
                                     predicted=A + A_dot * max(0.0, t - t_fit))
             self._refit(a)
-            if not a.ok:  # hidden for a while, or moved faster than predicted: search wider
+            if not a.tracked:  # hidden for a while, or moved faster than predicted: search wider
                 for c, part in a._parts.items():
                     part.tracker.recover(spot_px=spots.get(c))
                 self._refit(a)
@@ -474,9 +499,9 @@ class TissueTracker:
             if drift is not None and drift > self.config.max_epipolar_change_px:
                 lost.append(f"the left and right images disagree: the pair moved {drift:.1f}"
                             " px off the epipolar geometry")
-        anchor.ok = not lost
-        anchor.reason = "" if not lost else (f"{anchor.label}: tissue tracking lost ("
-                                             + "; ".join(lost) + ")")
+        anchor.tracked = not lost
+        anchor.lost_reason = "" if not lost else (f"{anchor.label}: tissue tracking lost ("
+                                                  + "; ".join(lost) + ")")
 
     def _epipolar_distances(self, anchor: Anchor, pairs: Mapping[str, np.ndarray]
                             ) -> np.ndarray:

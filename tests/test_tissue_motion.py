@@ -386,3 +386,33 @@ def test_a_point_drawn_on_an_older_frame_is_anchored_where_it_was_then():
         feed()
         truth = _project(bench, "left", bench.tissue_point_mm(st))
         assert anchor.ok and np.hypot(*(anchor.map("left", drawn) - truth)) < 0.3
+
+
+def test_an_anchor_whose_tracking_falls_behind_is_not_ok_and_does_not_run_on():
+    """A tracking thread starved of CPU leaves the fit behind the frames: extrapolated for
+    up to 50 ms, then held, and the anchor is not ok (the laser cannot emit) until a fit
+    catches up."""
+    bench = _moving_bench()
+    bench.laser_on = False
+    tracker = TissueTracker(("left",))
+
+    def feed(anchors):
+        for _ in range(5):
+            bench.advance(PERIOD_S)
+        fr = bench.cameras.grab()
+        tracker.update({"left": fr["left"].image}, {"left": fr["left"].stamp_s}, {},
+                       anchors=anchors)
+
+    feed([])
+    anchor = tracker.anchor({"left": np.array([320.0, 250.0])})
+    for _ in range(20):
+        feed([anchor])
+    assert anchor.ok
+    held = []
+    for _ in range(10):  # 100 ms without a fit
+        feed([])
+        held.append(anchor.map("left", np.array([320.0, 250.0])))
+    assert not anchor.ok and "behind the camera" in anchor.reason
+    assert np.allclose(held[-1], held[5])  # beyond 50 ms it stands still
+    feed([anchor])
+    assert anchor.ok and anchor.reason == ""
