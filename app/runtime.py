@@ -359,8 +359,12 @@ class Console:
         on = opts.tissue_tracking == "on" or (
             opts.tissue_tracking == "auto" and sim is not None and sim.tissue_moves)
         cams = tuple(c for c in ("left", "right") if c in self.bench.cameras.camera_names)
-        # Its own thread: the loop steps on while a frame pair is tracked (1.5-3 ms).
-        return TissueTracker(cams, threaded=True,
+        # A real bench: its own thread, the loop steps on while a frame pair is tracked
+        # (2-3 ms). The simulated bench's clock moves only with the loop's steps, so a
+        # thread running in wall time falls behind it under load (60-400 ms of bench time
+        # seen in CI): there the loop tracks each frame itself, as it renders it.
+        simulated = sim is not None and self.bench is sim
+        return TissueTracker(cams, threaded=not simulated,
                              F_left_right=self.calibration.F_left_right) if on else None
 
     def _loop_snapshot(self, faults: list[dict] | None = None) -> dict:
