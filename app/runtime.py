@@ -638,6 +638,10 @@ class Console:
         if out["limit_reached"]:
             out["problem"] = (f"fluence limit {out['max_fluence_j_cm2']:g} J/cm^2 reached "
                               "at the spot: no emission there (move on, or raise the limit)")
+        elif out["unplaced"]:
+            why = (out["fixed_to_tissue"] or {}).get("reason") or "the spot is not seen"
+            out["problem"] = (f"the spot cannot be placed on the dose map ({why}): no "
+                              "emission while a fluence limit is set")
         return out
 
     def _dose_map_writer(self, summary: dict) -> Callable[[], None]:

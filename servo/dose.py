@@ -219,6 +219,13 @@ class DoseTracker:
     where the tissue is that plane). Tissue coordinates are the projection on that plane
     (:meth:`servo.stereo.TissuePlane.to_2d`), so the map is centred on the workspace.
 
+    On moving tissue the map is fixed to the tissue by an anchor
+    (:attr:`anchor`, a :class:`servo.tissue_tracking.Anchor` the loop places where the
+    laser is first armed): the spot's pixels are carried back through the anchor's map to
+    the frame it was drawn on before they are placed, so a tissue point keeps its cell
+    however the tissue has moved since, and the limit counts what that point received.
+    While the anchor is lost the spot is not placed (with a limit set, no emission).
+
     Parameters
     ----------
     stereo : the metric stereo pair.
@@ -238,6 +245,8 @@ class DoseTracker:
         self.last_interval_s: float | None = None  # between the last two steps
         self.blocked = False  # the last period was refused by the limit
         self._t_prev: float | None = None
+        # The tissue the map is fixed to when it moves (None: still tissue, or not yet).
+        self.anchor = None
 
     @property
     def spot(self) -> SpotModel:
@@ -254,14 +263,24 @@ class DoseTracker:
         self.map.max_fluence_j_cm2 = max_fluence_j_cm2
 
     def clear(self) -> None:
-        """Zero the map (a new treatment area)."""
+        """Zero the map (a new treatment area; on moving tissue the next arming fixes it to
+        the tissue again)."""
         self.map.fluence_j_cm2[:] = 0.0
         self.map.energy_j = 0.0
         self.emitting_s = 0.0
+        self.anchor = None
+        self.last_mm = self.last_seen_mm = None
 
     def position_mm(self, uv: dict, *, stereo: bool) -> np.ndarray | None:
         """Tissue coordinates (2,) of the spot seen at ``uv`` (camera -> (2,) px or None),
-        or None when it cannot be placed."""
+        or None when it cannot be placed (nor while the :attr:`anchor` is not ok).
+        With an anchor, the pixels are first carried back to the frame it was drawn on."""
+        a = self.anchor
+        if a is not None:
+            if not a.ok:
+                return None
+            uv = {c: a.unmap(c, np.asarray(p, float)) for c, p in uv.items()
+                  if p is not None and c in a.cameras}
         left, right = uv.get("left"), uv.get("right")
         if left is None:
             return None
@@ -311,6 +330,8 @@ class DoseTracker:
         c = None if self.last_seen_mm is None else m.cell(self.last_seen_mm)
         at = None if c is None else round(float(m.fluence_j_cm2[c]), 6)
         limit = m.max_fluence_j_cm2
+        unplaced = bool(limit is not None and self.blocked and self.last_mm is None)
+        a = self.anchor
         return {
             "energy_j": round(m.energy_j, 6), "peak_j_cm2": round(m.peak_j_cm2(), 6),
             "emitting_s": round(self.emitting_s, 4), "at_spot_j_cm2": at,
@@ -318,7 +339,11 @@ class DoseTracker:
                                                           for x in self.last_seen_mm],
             "power_w": m.spot.power_w, "spot_diameter_mm": m.spot.diameter_mm,
             "profile": m.spot.profile, "max_fluence_j_cm2": limit,
-            "limit_reached": bool(limit is not None and self.blocked),
+            "limit_reached": bool(limit is not None and self.blocked and not unplaced),
+            # A limit is set and the spot cannot be placed on the map (not seen, or the
+            # tissue the map is fixed to is lost): no emission until it can.
+            "unplaced": unplaced,
+            "fixed_to_tissue": None if a is None else {"ok": a.ok, "reason": a.reason},
         }
 
 
@@ -327,7 +352,8 @@ def fluence_overlay_rgba(tracker: DoseTracker, camera: str, size_px: tuple[int, 
     """The fluence map drawn over ``camera``'s image: (H, W, 4) uint8 RGBA.
 
     Each tissue cell is mapped into the image through the tissue plane's homography
-    (:meth:`servo.stereo.MetricStereo.tissue2image`, ``cv2.warpPerspective``). Colours:
+    (:meth:`servo.stereo.MetricStereo.tissue2image`, ``cv2.warpPerspective``), and on moving
+    tissue on through the tracker's anchor (its drawn frame -> the last one). Colours:
     OpenCV's inferno map from 0 to ``full_scale_j_cm2`` (default the limit, else the peak);
     cells without dose are transparent, the others 40-85 % opaque with the fluence.
     """
@@ -349,6 +375,9 @@ def fluence_overlay_rgba(tracker: DoseTracker, camera: str, size_px: tuple[int, 
                   [0.0, m.cell_mm, m.origin[1] + 0.5 * m.cell_mm],
                   [0.0, 0.0, 1.0]])
     H = tracker.stereo.tissue2image(camera) @ A
+    anchor = tracker.anchor
+    if anchor is not None and camera in anchor.cameras:
+        H = np.vstack([anchor.affine(camera), [0.0, 0.0, 1.0]]) @ H
     return cv2.warpPerspective(grid, H, (w, h), flags=cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
 

@@ -72,6 +72,10 @@ MODE_CAMERAS: dict[str, tuple[str, ...]] = {"mono": ("left",), "stereo": ("left"
 # 0.02 rad/s (about 44 px/s in the image) a camera 10 ms late sees the spot 0.4 px away.
 HEALTH_STILL_RAD_S = 0.02
 
+# The dose map's anchor on moving tissue takes the texture within this of the spot where the
+# laser was armed (about 4.5 mm at 20 px/mm): a treatment area, not only the first spot.
+DOSE_ANCHOR_RADIUS_PX = 90.0
+
 
 def _anchor_of(goal) -> Anchor | None:
     """The anchor of a goal anchored to the tissue (itself, or inside a LeadGoal)."""
@@ -213,6 +217,9 @@ class ServoLoop:
     ) -> None:
         self.bench = bench
         self.tracking = tracking
+        # The frame the dose map could not be fixed to the tissue on (too little texture):
+        # tried again on the next one.
+        self._dose_anchor_failed_s: float | None = None
         self._zone_anchors: dict[int, tuple[Anchor, np.ndarray]] = {}
         self.anchor_problem: str | None = None  # why an anchor in use is lost (None: all ok)
         self.cameras = bench.cameras
@@ -733,9 +740,8 @@ class ServoLoop:
             # disarm since can only have cut it short: counting the whole interval errs on
             # the safe side). The position (0.1 ms) is needed only while armed or emitting.
             placed = (self.interlock.state != "standby" or self._gated_emitting) and not lost
-            self.dose.step(self.dose.position_mm({c: uv[c] for c in cfg.cameras},
-                                                 stereo=cfg.mode == "stereo")
-                           if placed else None, now, emitted=self._gated_emitting)
+            self.dose.step(self._dose_position_mm(uv) if placed else None, now,
+                           emitted=self._gated_emitting)
         self._gate_laser(now, uv, desired, lost)
         self._gated_emitting = self.interlock.state == "emitting"
         try:
@@ -749,6 +755,26 @@ class ServoLoop:
         self._n.iteration += 1
         return tel
 
+    def _dose_position_mm(self, uv: dict) -> np.ndarray | None:
+        """The spot's place (2,) mm in the dose map, or None. On moving tissue (tissue
+        tracking on) the map is first fixed to the tissue around the spot, in the frame the
+        spot was seen in by every camera of the mode (tried again on the next frame when
+        there is too little texture); until then, and while that anchor is lost, the spot
+        is not placed."""
+        cams = self.config.cameras
+        dose = self.dose
+        if self.tracking is not None and dose.anchor is None:
+            frame_s = self.last_grab["left"].stamp_s if "left" in self.last_grab else None
+            if any(uv.get(c) is None for c in cams) or frame_s == self._dose_anchor_failed_s:
+                return None
+            try:
+                dose.anchor = self.tracking.anchor({c: uv[c] for c in cams}, label="dose map",
+                                                   radius_px=DOSE_ANCHOR_RADIUS_PX)
+            except AnchorError:
+                self._dose_anchor_failed_s = frame_s
+                return None
+        return dose.position_mm({c: uv[c] for c in cams}, stereo=self.config.mode == "stereo")
+
     def _track_tissue(self, uv: dict, found: list[tuple[str, str]]) -> None:
         """Follow the tissue into the new frames; move the anchored zones; note an anchor
         that is lost (the fire condition ``anchored`` reads it)."""
@@ -757,9 +783,10 @@ class ServoLoop:
         if len(cams) < len(self.tracking.cameras):
             return
         try:
+            dose = self.dose.anchor if self.dose is not None else None
             self.tracking.update({c: grab[c].image for c in cams},
                                  {c: grab[c].stamp_s for c in cams}, {c: uv.get(c) for c in cams},
-                                 anchors=self.anchors())
+                                 anchors=self.anchors() + ([dose] if dose is not None else []))
             self._move_zones()
         except Exception as exc:  # a tracking failure is a fault, not a crash
             found.append(("internal_error", f"tissue tracking failed: {exc}"))

@@ -348,6 +348,11 @@ class Anchor:
         dt = min(self._frame_s.get(camera, t) - t, self.max_lag_s)
         return (A + A_dot * dt if dt > 0 else A), A_dot
 
+    def affine(self, camera: str) -> np.ndarray:
+        """The map (2, 3) from the frame it was drawn on to the last frame, in ``camera``
+        (pixels: ``p_now = A[:, :2] p_drawn + A[:, 2]``)."""
+        return self._A(camera)[0].copy()
+
     def map(self, camera: str, drawn_px: np.ndarray) -> np.ndarray:
         """Where pixels drawn at placement (N, 2) or (2,) are in the last frame (same
         shape)."""
@@ -533,13 +538,14 @@ class TissueTracker:
         return self._last, self._spots
 
     def anchor(self, drawn_px: Mapping[str, np.ndarray], *, label: str = "target",
-               at_s: float | None = None) -> Anchor:
+               at_s: float | None = None, radius_px: float | None = None) -> Anchor:
         """Anchor points drawn on the frames exposed at ``at_s`` (default the last ones;
         a page's click is drawn on the frame it showed, a moment older) (per camera (N, 2)
         or (2,) px) to the tissue around them. Raises :class:`AnchorError` when no frame
         has come yet or too little texture is there (the features within ``radius_px``,
-        or twice that when those are too few)."""
-        c_ = self.config
+        or twice that when those are too few; ``radius_px`` instead of the configuration's:
+        a wider field)."""
+        c_ = self.config if radius_px is None else replace(self.config, radius_px=radius_px)
         parts = {}
         frames, spots = self._frames_at(at_s)
         for c, pts in drawn_px.items():

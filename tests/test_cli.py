@@ -135,7 +135,8 @@ def test_motion_benchmark_prints_json():
     assert held["untracked"]["max_mm"] > 1.0  # the motion itself
     assert b["path"]["stereo"]["mean_mm"] < 0.1
     assert b["zones"]["emitting_periods"] > 0 and b["zones"]["emissions_inside_zone"] == 0
-    assert b["tracking_ms"]["stereo"]["n"] > 100
+    timing = b["tracking_ms"]["stereo"]
+    assert timing["alone"]["n"] > 100 and timing["in_loop"]["n"] > 100
 
 
 @pytest.mark.parametrize("argv, words", [

@@ -416,3 +416,137 @@ def test_an_anchor_whose_tracking_falls_behind_is_not_ok_and_does_not_run_on():
     assert np.allclose(held[-1], held[5])  # beyond 50 ms it stands still
     feed([anchor])
     assert anchor.ok and anchor.reason == ""
+
+
+# -- the dose on moving tissue ----------------------------------------------------------------
+P_W, D_MM = 2.0, 0.5  # treatment power, top-hat spot diameter
+AREA_CM2 = np.pi * (D_MM / 2) ** 2 / 100.0
+
+
+def _dosed_loop(mode="stereo", limit=None):
+    from servo.dose import DoseTracker, SpotModel
+
+    bench = _moving_bench()
+    loop = _loop(bench, mode)
+    loop.dose = DoseTracker(loop.calibration.stereo, SpotModel(P_W, D_MM))
+    st = _click(bench, loop)
+    loop.run(int(1.5 / PERIOD_S))
+    loop.arm()
+    assert _armed_emitting(loop, bench, 0.3)[-1] == "emitting"
+    loop.dose.clear()  # fixed to the tissue again at the next new frame
+    loop.dose.set_limit(limit)
+    return bench, loop, st
+
+
+def _map_mm(bench, loop, st, t_s) -> np.ndarray:
+    """Where tissue point ``st`` was at ``t_s`` in the dose map's coordinates: its pixels
+    then, from the motion model, placed by the calibration as the loop places a spot
+    (triangulated in stereo, met with the calibration's plane in mono)."""
+    X = bench.rig.tissue.material2world_mm(np.atleast_2d(st), t_s)[0]
+    m = loop.calibration.stereo
+    left = _project(bench, "left", X)
+    Y = m.triangulate_mm(left, _project(bench, "right", X)) \
+        if loop.config.mode == "stereo" else m.on_tissue_mm(left)
+    return m.tissue.to_2d(Y)
+
+
+@pytest.mark.parametrize("mode", ["stereo", "mono"])
+def test_the_dose_of_a_target_held_on_moving_tissue_stays_on_its_tissue_point(mode):
+    """A spot held on a breathing tissue point for 1 s deposits P t / area *there*; on the
+    calibration's fixed plane the same emission would be smeared over the motion."""
+    from servo.dose import FluenceMap, SpotModel
+
+    bench, loop, st = _dosed_loop(mode)
+    fixed_plane = FluenceMap(SpotModel(P_W, D_MM))  # the still-tissue placement, to compare
+    prev = None
+    t_anchor = None
+    for k in range(int(1.2 / PERIOD_S)):
+        if k % 25 == 0:
+            loop.heartbeat(True)
+        tel = loop.step()
+        assert tel.laser == "emitting"
+        if t_anchor is None and loop.dose.anchor is not None:
+            t_anchor = _frame_time(loop)  # the frame the map was fixed on
+        s = loop.last_spots
+        here = loop.dose.stereo.tissue.to_2d(
+            loop.dose.stereo.triangulate_mm([s["left"].u, s["left"].v],
+                                            [s["right"].u, s["right"].v])
+            if mode == "stereo" else loop.dose.stereo.on_tissue_mm([s["left"].u, s["left"].v]))
+        fixed_plane.deposit(here, PERIOD_S, from_mm=prev)
+        prev = here
+    assert t_anchor is not None and loop.dose.anchor.ok
+    d = loop.dose
+    # Placed from the first new frame on (at most 10 ms unplaced, counted as energy only).
+    assert d.emitting_s == pytest.approx(1.2, abs=1e-6)
+    assert d.map.energy_j == pytest.approx(P_W * 1.2, rel=1e-6)
+    assert d.map.peak_j_cm2() == pytest.approx(P_W * 1.19 / AREA_CM2, rel=0.015)
+    # The dose sits where the tissue point was when the map was fixed (0.03 mm: 0.6 px).
+    where = _map_mm(bench, loop, st, t_anchor)
+    assert np.linalg.norm(d.last_mm - where) < 0.03, (d.last_mm, where)
+    assert d.map.at(where) > 0.9 * d.map.peak_j_cm2()
+    assert fixed_plane.peak_j_cm2() < 0.5 * d.map.peak_j_cm2()  # what it would have been
+
+
+def test_the_fluence_limit_holds_for_a_tissue_point_that_moves():
+    """The limit stops emission when the breathing tissue point under the spot has had it,
+    as on still tissue (``tests/test_dose.py``: 4 periods early, the interlock looks that far
+    ahead), and it stays stopped there."""
+    limit = 100.0  # J/cm^2 at one tissue point: reached after 0.098 s
+    bench, loop, st = _dosed_loop(limit=limit)
+    states = _armed_emitting(loop, bench, 0.4)
+    first = states.index("ready")
+    assert all(x == "ready" for x in states[first:])
+    rate = P_W / AREA_CM2  # J/cm^2 per s under the spot
+    assert first * PERIOD_S == pytest.approx(limit / rate - 4 * PERIOD_S, abs=0.003)
+    assert loop.dose.summary()["limit_reached"]
+    assert loop.interlock.conditions.unmet() == ["under_fluence_limit"]
+    assert limit - 6 * PERIOD_S * rate < loop.dose.map.peak_j_cm2() <= limit * (1 + 1e-9)
+
+
+def test_a_dose_map_whose_tissue_is_lost_stops_emission_under_a_limit():
+    bench, loop, st = _dosed_loop(limit=1e6)
+    assert _armed_emitting(loop, bench, 0.2)[-1] == "emitting"
+    yy, xx = np.mgrid[0:480, 0:640]
+    for c in ("left", "right"):  # an instrument over the tissue around the spot
+        s = loop.last_spots[c]
+        r = np.hypot(xx - s.u, yy - s.v)
+        bench.covers[c] = (r > 25) & (r < 200)
+    states = _armed_emitting(loop, bench, 0.3)
+    assert states[-1] == "ready"
+    d = loop.dose.summary()
+    assert d["unplaced"] and not d["limit_reached"], d
+    assert "dose map: tissue tracking lost" in d["fixed_to_tissue"]["reason"], d
+    assert "under_fluence_limit" in loop.interlock.conditions.unmet()
+    bench.covers.clear()  # found again: placed, and emission resumes
+    assert _armed_emitting(loop, bench, 0.3)[-1] == "emitting"
+    assert loop.dose.summary()["fixed_to_tissue"]["ok"]
+
+
+@pytest.mark.parametrize("mode", ["stereo", "mono"])
+def test_the_dose_overlay_follows_the_tissue(mode):
+    """The heat map drawn over the image moves with the tissue point that had the dose.
+    Mono draws it where the spot was (within 0.3 px); stereo places the dose by
+    triangulation and draws it through the calibration's plane, which the breathing fold
+    is off by a fraction of a mm: a parallax of its own (2.5 px here), that the motion does
+    not change."""
+    from servo.dose import fluence_overlay_rgba
+
+    bench, loop, st = _dosed_loop(mode)
+    _armed_emitting(loop, bench, 0.2)
+    loop.disarm()
+    loop.clear_goals()  # the spot is left where it was, the tissue moves on
+
+    def offset_px():
+        rgba = fluence_overlay_rgba(loop.dose, "left", (640, 480))
+        ys, xs = np.nonzero(rgba[..., 3] > 0)
+        w = rgba[ys, xs, 3].astype(float)
+        centre = np.array([(xs * w).sum(), (ys * w).sum()]) / w.sum()
+        X = bench.rig.tissue.material2world_mm(np.atleast_2d(st), _frame_time(loop))[0]
+        return centre - _project(bench, "left", X), _project(bench, "left", X)
+
+    before, was = offset_px()
+    loop.run(int(1.0 / PERIOD_S))
+    after, now = offset_px()
+    assert np.linalg.norm(now - was) > 3.0  # px: the tissue point has gone elsewhere
+    assert np.linalg.norm(after - before) < 0.5, (before, after)
+    assert np.linalg.norm(after) < (3.0 if mode == "stereo" else 0.3), after

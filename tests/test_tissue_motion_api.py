@@ -117,3 +117,32 @@ def test_a_followed_path_is_shown_where_the_tissue_carried_it(client, console):
     moved = np.abs(np.array(later["left"]) - np.array(first["left"])).max()
     assert moved > 0.5, moved
     client.post("/api/clear", headers=H)
+
+
+def test_the_dose_stays_on_the_breathing_tissue_through_the_api(client, console):
+    """Emission on a clicked target of the breathing fold: the dose map is fixed to the
+    tissue (``fixed_to_tissue``), and its peak is the held spot's P t / area (on the fixed
+    plane it would be smeared over the motion)."""
+    r = client.post("/api/target", json={"camera": "left", "u": 300.0, "v": 260.0}, headers=H)
+    assert r.status_code == 200, r.text
+    _wait(client, lambda s: s["servo"] == "converged")
+    assert client.delete("/api/dose", headers=H).status_code == 200
+    client.post("/api/heartbeat", json={"fire": False}, headers=H)
+    assert client.post("/api/laser/arm", headers=H).status_code == 200
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.5:
+            client.post("/api/heartbeat", json={"fire": True}, headers=H)
+            time.sleep(0.05)
+    finally:
+        client.post("/api/heartbeat", json={"fire": False}, headers=H)
+        client.post("/api/laser/disarm", headers=H)
+    d = _state(client)["dose"]
+    assert d["fixed_to_tissue"] == {"ok": True, "reason": ""}, d
+    assert d["emitting_s"] > 0.2, d
+    area_cm2 = np.pi * (d["spot_diameter_mm"] / 2) ** 2 / 100.0
+    assert d["peak_j_cm2"] == pytest.approx(d["power_w"] * d["emitting_s"] / area_cm2,
+                                            rel=0.05), d
+    png = client.get("/api/dose/overlay/left.png", headers=H)
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    client.post("/api/clear", headers=H)

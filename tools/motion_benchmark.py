@@ -15,8 +15,11 @@ measured is the method, not this machine's scheduling):
   with the beam inside the zone on the tissue (must be 0), and how far the zone's polygon
   was from its tissue (px);
 - ``tracking_ms``: the tissue tracking's time per new frame set (a pair in stereo) of the
-  held target (wall clock, this machine), and ``render_ms`` the simulated cameras'
-  per-frame rendering.
+  held target (wall clock, this machine): the frame sets of the held target replayed
+  through a new tracker with the same anchor, as a camera delivers them (``alone``), and
+  as measured in the loop (``in_loop``), while the simulated cameras render the next
+  exposure on the other core (``render_ms``: about 2 ms per frame and camera, work a real
+  camera does not ask of the machine).
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ PERIOD_S = 0.002
 class _Run:
     """A calibrated moving bench and a loop on it (tracking on or off)."""
 
-    def __init__(self, motion, mode: str, *, tracking: bool) -> None:
+    def __init__(self, motion, mode: str, *, tracking: bool, keep_frames: int = 0) -> None:
         self.bench = SimulatedBench(tissue_motion=motion, camera_fps=100.0)
         cal = self.bench.calibrate()
         cfg = LoopConfig(mode=mode)
@@ -50,12 +53,21 @@ class _Run:
                               tracking=TissueTracker(cfg.cameras) if tracking else None)
         self.loop.start()
         self.tracking_s: list[float] = []
+        # The first frame sets tracked (images, exposure times, spots per camera), to replay.
+        self.frames: list[tuple[dict, dict, dict]] = []
+        self.keep_frames = keep_frames
         self.run(10)
 
     def step(self):
         tel = self.loop.step()
         if self.loop.tracking is not None and self.loop._new_frame:
             self.tracking_s.append(self.loop.tracking.last_update_s)
+        if self.loop._new_frame and len(self.frames) < self.keep_frames:
+            grab, spots = self.loop.last_grab, self.loop.last_spots
+            self.frames.append(({c: g.image for c, g in grab.items()},
+                                {c: g.stamp_s for c, g in grab.items()},
+                                {c: None if spots.get(c) is None
+                                 else np.array([spots[c].u, spots[c].v]) for c in grab}))
         return tel
 
     def run(self, n: int) -> None:
@@ -83,8 +95,10 @@ class _Run:
 
 
 def _hold(motion, mode: str, seconds: float, *, tracking: bool) -> tuple[dict, _Run]:
-    r = _Run(motion, mode, tracking=tracking)
+    r = _Run(motion, mode, tracking=tracking, keep_frames=300 if tracking else 0)
     px, st = r.drawn(np.array([[300.0, 260.0]]))
+    r.drawn_px = px
+    r.frames.clear()
     r.loop.set_target({c: p[0] for c, p in px.items()})
     err = []
     for k in range(int(seconds / PERIOD_S)):
@@ -145,6 +159,24 @@ def _zones(motion, seconds: float) -> dict:
             "zone_error_max_px": round(worst, 3)}
 
 
+def _replay_s(run: _Run, drawn: dict[str, np.ndarray]) -> list[float]:
+    """The tracking time (s) of each frame set of ``run`` replayed through a new tracker,
+    anchored at ``drawn`` on the first (the frames are all in memory: what is timed is the
+    tracking, as it would run on frames from cameras)."""
+    first, *rest = run.frames
+    tracker = TissueTracker(run.loop.tracking.cameras)
+    tracker.update(*first)
+    anchor = tracker.anchor(drawn)
+    out = []
+    for frames in rest:
+        t0 = time.perf_counter()
+        tracker.update(*frames, anchors=[anchor])
+        out.append(time.perf_counter() - t0)
+    if not anchor.ok:
+        raise RuntimeError(f"the replayed anchor was lost: {anchor.reason}")
+    return out
+
+
 def _stats_ms(values_s: Sequence[float]) -> dict:
     v = np.asarray(values_s) * 1e3
     return {"p50": round(float(np.median(v)), 3), "p99": round(float(np.percentile(v, 99)), 3),
@@ -191,7 +223,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     out["tracking_ms"] = {}
     for mode in modes:
         tracked, run = _hold(motion, mode, seconds, tracking=True)
-        out["tracking_ms"][mode] = _stats_ms(run.tracking_s)  # per frame set (pair)
+        out["tracking_ms"][mode] = {  # per frame set (a pair in stereo)
+            "alone": _stats_ms(_replay_s(run, run.drawn_px)),
+            "in_loop": _stats_ms(run.tracking_s)}
         out["target"][mode] = {"tracked": tracked}
         if mode == "stereo":
             out["target"][mode]["untracked"] = _hold(motion, mode, seconds, tracking=False)[0]

@@ -25,11 +25,12 @@ export function renderDose(now) {
     for (const cam of CAMERAS) panes[cam].dose.hidden = true;
     return;
   }
-  box.dataset.state = d.limit_reached ? "limit" : "ok";
+  box.dataset.state = d.limit_reached || d.unplaced ? "limit" : "ok";
   box.textContent = `${fmt(d.energy_j)} J in ${fmt(d.emitting_s, 1)} s · peak ` +
     `${fmt(d.peak_j_cm2, 0)} J/cm² · here ${fmt(d.at_spot_j_cm2, 0)} J/cm²` +
     (d.max_fluence_j_cm2 ? ` · limit ${fmt(d.max_fluence_j_cm2, 0)}` : "") +
-    (d.limit_reached ? " — LIMIT REACHED here" : "");
+    (d.limit_reached ? " — LIMIT REACHED here" : "") +
+    (d.unplaced ? " — spot not placed on the map: no emission under the limit" : "");
   box.title = d.problem || "";
   if (!formFilled) {
     formFilled = true;
