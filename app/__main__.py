@@ -34,7 +34,7 @@ from servo.bringup import check_bench
 from servo.dose import SpotModel
 from servo.geometry import transform_points
 from servo.recording import default_db_path
-from servo.sim.motion import MOTION_PRESETS
+from servo.sim.motion import MOTION_PRESETS, amplitude_problem
 
 from .api import DEFAULT_HOSTS, create_app
 from .loop_process import LoopProcessError, LoopProcessSpec, RemoteConsole
@@ -151,10 +151,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         ap.error("--specular is for --bench sim (a bench file sets [sim] specular)")
     if args.tissue_motion != "none" and args.bench != "sim":
         ap.error("--tissue-motion is for --bench sim (a bench file sets [sim] tissue_motion)")
-    for name in ("breathing_mm", "pulse_mm"):
-        v = getattr(args, name)
-        if not (math.isfinite(v) and 0 <= v <= 10):
-            ap.error(f"--{name.replace('_', '-')} must be in [0, 10] mm")
+    if problem := amplitude_problem(breathing_mm=args.breathing_mm, pulse_mm=args.pulse_mm):
+        ap.error(problem)
     return args
 
 

@@ -28,7 +28,7 @@ from .analysis import summarise_run
 from .loop import LoopConfig, ServoLoop, Telemetry
 from .plots import image_plot, time_plot
 from .sim import SimulatedBench
-from .sim.motion import MOTION_PRESETS, tissue_motion
+from .sim.motion import MOTION_PRESETS, amplitude_problem, tissue_motion
 from .sim.render import RenderConfig
 from .tissue_tracking import TissueTracker
 
@@ -148,10 +148,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error("--gain must be positive")
     if not (args.duration > 0 and np.isfinite(args.duration)):
         ap.error("--duration must be positive")
-    for name in ("breathing_mm", "pulse_mm"):
-        v = getattr(args, name)
-        if not (np.isfinite(v) and 0 <= v <= 10):
-            ap.error(f"--{name.replace('_', '-')} must be in [0, 10] mm")
+    if problem := amplitude_problem(breathing_mm=args.breathing_mm, pulse_mm=args.pulse_mm):
+        ap.error(problem)
     tracking = None if args.tissue_tracking is None else args.tissue_tracking == "on"
     try:
         tel, summary, bench = run_scenario(

@@ -36,7 +36,7 @@ from servo.geometry import transform_points
 from servo.goals import PathGoal, distance_to_polyline_px
 from servo.loop import LoopConfig, ServoLoop
 from servo.sim import SimulatedBench
-from servo.sim.motion import MOTION_PRESETS, tissue_motion
+from servo.sim.motion import MOTION_PRESETS, amplitude_problem, tissue_motion
 from servo.tissue_tracking import TissueTracker
 
 PERIOD_S = 0.002
@@ -207,10 +207,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not (np.isfinite(args.seconds) and 3.0 <= args.seconds <= 600):
         ap.error("--seconds must be in [3, 600]")
-    for name in ("breathing_mm", "pulse_mm"):
-        v = getattr(args, name)
-        if not (np.isfinite(v) and 0 <= v <= 10):
-            ap.error(f"--{name.replace('_', '-')} must be in [0, 10] mm")
+    if problem := amplitude_problem(breathing_mm=args.breathing_mm, pulse_mm=args.pulse_mm):
+        ap.error(problem)
     motion = tissue_motion(args.motion, breathing_mm=args.breathing_mm, pulse_mm=args.pulse_mm)
     seconds = 4.0 if args.quick else args.seconds
     modes = ("stereo",) if args.quick else ("stereo", "mono")

@@ -106,6 +106,15 @@ class TissueMotion:
         return amp * np.exp(-0.5 * r2 / self.bend_width_mm**2)
 
 
+def amplitude_problem(*, breathing_mm: float, pulse_mm: float) -> str | None:
+    """What is wrong with the command lines' ``--breathing-mm`` / ``--pulse-mm`` (the checks
+    of :class:`TissueMotion`, named as the options), or None."""
+    for option, v in (("--breathing-mm", breathing_mm), ("--pulse-mm", pulse_mm)):
+        if not (isinstance(v, int | float) and math.isfinite(v) and 0 <= v <= 10):
+            return f"{option} must be in [0, 10] mm, got {v!r}"
+    return None
+
+
 def tissue_motion(preset: MotionPreset | str, *, breathing_mm: float = 2.0,
                   pulse_mm: float = 0.2, drift_mm_s: float = 0.05,
                   bend_mm: float | None = None) -> TissueMotion | None:

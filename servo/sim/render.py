@@ -133,18 +133,26 @@ class CameraRenderer:
         self.cfg = config or RenderConfig()
         self.cam = rig.cameras[camera]
         self.background = render_background(rig, self.cam, self.cfg, texture)
-        rng = np.random.default_rng(self.cfg.seed + zlib.crc32(camera.encode()) % 1000)
-        self._rng = rng
+        rng = self._init_noise(camera)
         bank = []
         for _ in range(self.cfg.n_noise_frames):
             noise = rng.normal(0.0, self.cfg.noise_sigma, self.background.shape)
             bank.append(np.clip(self.background + noise, 0, 255).astype(np.uint8))
         self._bank = bank
+        self._init_spot_noise()
+
+    def _init_noise(self, camera: str) -> np.random.Generator:
+        """The camera's noise generator (seeded by its name), to draw the frames' noise
+        from, then :meth:`_init_spot_noise`."""
+        self._rng = np.random.default_rng(self.cfg.seed + zlib.crc32(camera.encode()) % 1000)
         self._k = 0
         self._colour = np.array(self.cfg.spot_colour, np.float32)
+        return self._rng
+
+    def _init_spot_noise(self) -> None:
         # Fresh-looking noise for the spot window without drawing normals every frame: a
         # pool much larger than a window, read at a random offset.
-        self._noise_pool = rng.normal(0.0, self.cfg.noise_sigma, (256, 256, 3)).astype(
+        self._noise_pool = self._rng.normal(0.0, self.cfg.noise_sigma, (256, 256, 3)).astype(
             np.float32)
 
     def render(self, view: SpotView | None, *, power: float = 1.0) -> np.ndarray:
@@ -227,16 +235,13 @@ class MovingTissueRenderer(CameraRenderer):
             layer = np.zeros((h, w, 3), np.float32)
             _add_speculars(layer, in_aperture.reshape(h, w), np.random.default_rng(cfg.seed + 17))
             self._glints = np.clip(layer, 0, 255).astype(np.uint8)
-        rng = np.random.default_rng(cfg.seed + zlib.crc32(camera.encode()) % 1000)
-        self._rng = rng
+        rng = self._init_noise(camera)
         self._noise = []
         for _ in range(cfg.n_noise_frames):
             n = rng.normal(0.0, cfg.noise_sigma, (h, w, 3))
             self._noise.append((np.clip(n, 0, 255).astype(np.uint8),
                                 np.clip(-n, 0, 255).astype(np.uint8)))
-        self._k = 0
-        self._colour = np.array(cfg.spot_colour, np.float32)
-        self._noise_pool = rng.normal(0.0, cfg.noise_sigma, (256, 256, 3)).astype(np.float32)
+        self._init_spot_noise()
         self.background = self.clean_frame()
 
     def texture_map(self, time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
