@@ -240,6 +240,12 @@ class BenchView:
     def _build_scene(self) -> None:
         rig, scene = self.rig, self.server.scene
         scene.set_up_direction("-y")  # bench w_y points down
+        # No shadow maps (viser's default lights cast them: a depth pass per light and
+        # frame). On a PC without a GPU the browser draws the view's WebGL frames on the
+        # CPU the page needs: its GPU process took 0.38 core with them, 0.30 without, 0.12
+        # for the page alone (idle console). The environment map stays: without it the
+        # textured tissue renders black.
+        scene.configure_default_lights(enabled=True, cast_shadow=False)
         scene.add_frame("/world", axes_length=5 * SCALE, axes_radius=0.15 * SCALE,
                         origin_radius=0.3 * SCALE)
         self.frustums: dict[str, viser.CameraFrustumHandle] = {}
