@@ -67,9 +67,11 @@ _GEOMETRY_EPS_RAD = 2e-5  # (2e-5 rad: the spot moves ~2 um on the fold, far bel
 # the spot read-out at most this often,
 _TEXT_PERIOD_S = 0.5
 # and the camera thumbnails when a spot moved by this much (at most max_frame_hz), else
-# every _IDLE_FRAME_PERIOD_S so that the images stay live.
+# every _IDLE_FRAME_PERIOD_S so that the images stay live. (Each thumbnail sent makes the
+# browser draw a quarter second of frames: refreshed every 2 s, an idle view cost the GPU
+# process of a browser without a GPU 0.28-0.33 core; every 10 s, about 0.2.)
 _THUMB_MOVE_PX = 1.0
-_IDLE_FRAME_PERIOD_S = 2.0
+_IDLE_FRAME_PERIOD_S = 10.0
 
 
 def click_ray_to_tissue_point(

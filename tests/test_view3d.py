@@ -327,7 +327,7 @@ def test_still_scene_sends_nothing_but_the_idle_thumbnails(view: BenchView,
         time.sleep(0.05)
     assert n >= 20
     assert view.sent["geometry"] == before["geometry"], view.sent
-    assert view.sent["frames"] == before["frames"], view.sent  # idle thumbnails: every 2 s
+    assert view.sent["frames"] == before["frames"], view.sent  # idle thumbnails: every 10 s
     assert view.sent["text"] - before["text"] <= 4, view.sent  # the read-out at most 2 Hz
     # A real motion goes out at once: the beam, and the thumbnails once the spot moved.
     time.sleep(0.25)
