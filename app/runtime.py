@@ -571,6 +571,12 @@ class Console:
         lost = self.loop.anchor_problem
         if lost is not None:  # as long as it lasts
             out.insert(0, f"{lost}: the laser cannot emit; place it again")
+        dose = self.dose
+        anchor = dose.anchor if dose is not None else None
+        if anchor is not None and not anchor.ok:  # the map's tissue, as long as it is lost
+            out.insert(0, f"{anchor.reason}: the dose is not mapped" + (
+                ", and under the fluence limit the laser cannot emit"
+                if dose.map.max_fluence_j_cm2 is not None else ""))
         problem = self.recording_problem()
         if problem is not None:
             out.insert(0, problem + ": laser cannot be armed")

@@ -145,4 +145,18 @@ def test_the_dose_stays_on_the_breathing_tissue_through_the_api(client, console)
                                             rel=0.05), d
     png = client.get("/api/dose/overlay/left.png", headers=H)
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    # The map's tissue covered: the banner says the dose is not mapped, as long as it lasts.
+    sim = console.opened.sim
+    spots = _state(client)["spots"]
+    yy, xx = np.mgrid[0:480, 0:640]
+    try:
+        for c in ("left", "right"):
+            r = np.hypot(xx - spots[c]["u"], yy - spots[c]["v"])
+            sim.covers[c] = (r > 25) & (r < 200)
+        s = _wait(client, lambda s: any("dose map: tissue tracking lost" in w
+                                        for w in s["warnings"]))
+        assert s["dose"]["fixed_to_tissue"]["ok"] is False
+    finally:
+        sim.covers.clear()
+    _wait(client, lambda s: s["dose"]["fixed_to_tissue"]["ok"])
     client.post("/api/clear", headers=H)
