@@ -22,10 +22,15 @@ import numpy as np
 
 from .surfaces import Surface
 
-__all__ = ["MOTION_PRESETS", "MovingSurface", "TissueMotion", "tissue_motion"]
+__all__ = ["MAX_AMPLITUDE_MM", "MOTION_PRESETS", "MovingSurface", "TissueMotion",
+           "amplitude_problem", "tissue_motion"]
 
 MotionPreset = Literal["none", "breathing", "pulse", "all"]
 MOTION_PRESETS: tuple[str, ...] = ("none", "breathing", "pulse", "all")
+
+
+# The largest amplitude (mm) of any motion term (and drift rate, mm/s) accepted.
+MAX_AMPLITUDE_MM = 10.0
 
 
 @dataclass(frozen=True)
@@ -60,8 +65,9 @@ class TissueMotion:
     def __post_init__(self) -> None:
         for name in ("breathing_mm", "pulse_mm", "drift_mm_s", "bend_mm"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and 0 <= v <= 10):
-                raise ValueError(f"{name} must be in [0, 10], got {v!r}")
+            if not (isinstance(v, int | float) and math.isfinite(v)
+                    and 0 <= v <= MAX_AMPLITUDE_MM):
+                raise ValueError(f"{name} must be in [0, {MAX_AMPLITUDE_MM:g}], got {v!r}")
         for name in ("breathing_hz", "pulse_hz"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and 0 < v <= 10):
@@ -110,8 +116,8 @@ def amplitude_problem(*, breathing_mm: float, pulse_mm: float) -> str | None:
     """What is wrong with the command lines' ``--breathing-mm`` / ``--pulse-mm`` (the checks
     of :class:`TissueMotion`, named as the options), or None."""
     for option, v in (("--breathing-mm", breathing_mm), ("--pulse-mm", pulse_mm)):
-        if not (isinstance(v, int | float) and math.isfinite(v) and 0 <= v <= 10):
-            return f"{option} must be in [0, 10] mm, got {v!r}"
+        if not (isinstance(v, int | float) and math.isfinite(v) and 0 <= v <= MAX_AMPLITUDE_MM):
+            return f"{option} must be in [0, {MAX_AMPLITUDE_MM:g}] mm, got {v!r}"
     return None
 
 
