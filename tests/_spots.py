@@ -300,3 +300,13 @@ def render_local(
 def to_gray(bgr: np.ndarray) -> np.ndarray:
     """Grayscale conversion of a colour frame (the spot is then only ~60 % as bright)."""
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+
+
+def ring_mask(u: float, v: float, inner_px: float, outer_px: float,
+              shape: tuple[int, int] = SHAPE) -> np.ndarray:
+    """(H, W) bool: the pixels between ``inner_px`` and ``outer_px`` of (u, v), an
+    instrument over the tissue around a spot that leaves the spot itself in view (for the
+    simulated bench's ``covers``)."""
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    r = np.hypot(xx - u, yy - v)
+    return (r > inner_px) & (r < outer_px)

@@ -19,6 +19,8 @@ from servo.sim.motion import MovingSurface, TissueMotion, tissue_motion
 from servo.sim.render import _mirror_rays, _texture_maps
 from servo.tissue_tracking import TissueTracker, TrackingConfig
 
+from ._spots import ring_mask
+
 PERIOD_S = 0.002
 
 
@@ -270,12 +272,9 @@ def test_covered_texture_stops_emission_until_the_target_is_placed_again():
     assert _armed_emitting(loop, bench, 0.5)[-1] == "emitting"
     # An instrument covers the tissue around the target (not the spot and its detection
     # window: a spot with steel right next to it is issue 10's, the detector's).
-    h, w = 480, 640
     for c in ("left", "right"):
         spot = loop.last_spots[c]
-        yy, xx = np.mgrid[0:h, 0:w]
-        r = np.hypot(xx - spot.u, yy - spot.v)
-        bench.covers[c] = (r > 25) & (r < 120)
+        bench.covers[c] = ring_mask(spot.u, spot.v, 25, 120)
     states = _armed_emitting(loop, bench, 0.3)
     assert states[-1] == "ready", states[-5:]
     assert loop.interlock.conditions.unmet() == ["anchored"], loop.interlock.conditions
@@ -506,11 +505,9 @@ def test_the_fluence_limit_holds_for_a_tissue_point_that_moves():
 def test_a_dose_map_whose_tissue_is_lost_stops_emission_under_a_limit():
     bench, loop, st = _dosed_loop(limit=1e6)
     assert _armed_emitting(loop, bench, 0.2)[-1] == "emitting"
-    yy, xx = np.mgrid[0:480, 0:640]
     for c in ("left", "right"):  # an instrument over the tissue around the spot
         s = loop.last_spots[c]
-        r = np.hypot(xx - s.u, yy - s.v)
-        bench.covers[c] = (r > 25) & (r < 200)
+        bench.covers[c] = ring_mask(s.u, s.v, 25, 200)
     states = _armed_emitting(loop, bench, 0.3)
     assert states[-1] == "ready"
     d = loop.dose.summary()

@@ -14,6 +14,7 @@ from app.api import create_app
 from app.runtime import Console, ConsoleOptions
 from servo.assemble import sim_bench
 
+from ._spots import ring_mask
 from ._waits import api_state, wait_api_state
 
 TOKEN = "test-token-123"
@@ -84,11 +85,8 @@ def test_a_lost_anchor_is_shown_until_it_is_found_or_placed_again(client, consol
     assert r.status_code == 200, r.text
     s = _wait(client, lambda s: s["servo"] == "converged")
     sim = console.opened.sim
-    yy, xx = np.mgrid[0:480, 0:640]
-    for c in ("left", "right"):
-        p = s["spots"][c]
-        r = np.hypot(xx - p["u"], yy - p["v"])
-        sim.covers[c] = (r > 25) & (r < 120)  # an instrument over the tissue around it
+    for c in ("left", "right"):  # an instrument over the tissue around it
+        sim.covers[c] = ring_mask(s["spots"][c]["u"], s["spots"][c]["v"], 25, 120)
     try:
         s = _wait(client, lambda s: not s["fire_conditions"]["anchored"])
         assert not s["anchors"][0]["ok"] and "tissue tracking lost" in s["anchors"][0]["reason"]
@@ -148,11 +146,9 @@ def test_the_dose_stays_on_the_breathing_tissue_through_the_api(client, console)
     # The map's tissue covered: the banner says the dose is not mapped, as long as it lasts.
     sim = console.opened.sim
     spots = _state(client)["spots"]
-    yy, xx = np.mgrid[0:480, 0:640]
     try:
         for c in ("left", "right"):
-            r = np.hypot(xx - spots[c]["u"], yy - spots[c]["v"])
-            sim.covers[c] = (r > 25) & (r < 200)
+            sim.covers[c] = ring_mask(spots[c]["u"], spots[c]["v"], 25, 200)
         s = _wait(client, lambda s: any("dose map: tissue tracking lost" in w
                                         for w in s["warnings"]))
         assert s["dose"]["fixed_to_tissue"]["ok"] is False
