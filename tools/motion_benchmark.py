@@ -45,7 +45,7 @@ PERIOD_S = 0.002
 class _Run:
     """A calibrated moving bench and a loop on it (tracking on or off)."""
 
-    def __init__(self, motion, mode: str, *, tracking: bool, keep_frames: int = 0) -> None:
+    def __init__(self, motion, mode: str, *, tracking: bool) -> None:
         self.bench = SimulatedBench(tissue_motion=motion, camera_fps=100.0)
         cal = self.bench.calibrate()
         cfg = LoopConfig(mode=mode)
@@ -53,9 +53,11 @@ class _Run:
                               tracking=TissueTracker(cfg.cameras) if tracking else None)
         self.loop.start()
         self.tracking_s: list[float] = []
-        # The first frame sets tracked (images, exposure times, spots per camera), to replay.
+        # Frame sets tracked (images, exposure times, spots per camera), kept to replay from
+        # when keep_frames is set, up to that many.
         self.frames: list[tuple[dict, dict, dict]] = []
-        self.keep_frames = keep_frames
+        self.keep_frames = 0
+        self.drawn_px: dict[str, np.ndarray] | None = None  # the held target, as drawn
         self.run(10)
 
     def step(self):
@@ -95,10 +97,10 @@ class _Run:
 
 
 def _hold(motion, mode: str, seconds: float, *, tracking: bool) -> tuple[dict, _Run]:
-    r = _Run(motion, mode, tracking=tracking, keep_frames=300 if tracking else 0)
+    r = _Run(motion, mode, tracking=tracking)
     px, st = r.drawn(np.array([[300.0, 260.0]]))
     r.drawn_px = px
-    r.frames.clear()
+    r.keep_frames = 300 if tracking else 0
     r.loop.set_target({c: p[0] for c, p in px.items()})
     err = []
     for k in range(int(seconds / PERIOD_S)):
