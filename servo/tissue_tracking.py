@@ -51,7 +51,10 @@ class TrackingConfig:
         (``cv2.goodFeaturesToTrack``), within ``radius_px`` of what was drawn.
     min_distance_px : least distance between two of them.
     win_px, levels : the Lucas-Kanade window and pyramid levels (up to 2**levels * win / 2
-        px of motion between the reference and a frame is found: about 80 px, 4 mm).
+        px of motion between the reference and a frame is found: about 110 px; a search,
+        :meth:`ImageTracker.recover`, is bounded by its 90 px crop, 4.5 mm).
+        15 px and 32 features: the same accuracy as 21 px and 48 (``tools.motion_benchmark``:
+        0.011 mm RMS held, 0.006 mm on a path) at three quarters of the time.
     fb_max_px : forward-backward error above which a feature is not used in a frame.
     spot_mask_px : features closer than this to the laser spot (in the frame, or in the
         reference image) are not used (the spot would drag their window).
@@ -66,11 +69,11 @@ class TrackingConfig:
     min_grey : darker pixels are not tissue (the endoscope's housing, beyond the fold).
     """
 
-    max_features: int = 48
+    max_features: int = 32
     quality: float = 0.01
     min_distance_px: float = 6.0
-    win_px: int = 21
-    levels: int = 3
+    win_px: int = 15
+    levels: int = 4
     fb_max_px: float = 0.25
     spot_mask_px: float = 18.0
     radius_px: float = 45.0
@@ -206,7 +209,7 @@ class ImageTracker:
 
     def recover(self, *, spot_px: np.ndarray | None = None) -> None:
         """Search again, in the last frame, for the features not tracked in it (the full
-        pyramid, up to about 80 px from where they were last seen): after they were hidden
+        pyramid, up to about 90 px from where they were last seen): after they were hidden
         for a while, or the tissue moved faster than predicted."""
         stale = np.flatnonzero(~self.good)
         if len(stale):
@@ -257,14 +260,19 @@ class ImageTracker:
         if n < c.min_inliers:
             return None, n, math.inf
         src, dst = self.ref_pts[self.good], self.pts[self.good]
+        # RANSAC picks the inliers; the map is then their least-squares fit (the affine map
+        # is linear in its parameters, so this is what OpenCV's Levenberg-Marquardt refine
+        # converges to, at a tenth of its cost: 6 against 60 us).
         A, inl = cv2.estimateAffine2D(src, dst, method=cv2.RANSAC,
-                                      ransacReprojThreshold=3 * c.max_rms_px, refineIters=10)
+                                      ransacReprojThreshold=3 * c.max_rms_px, refineIters=0)
         if A is None:
             return None, 0, math.inf
         inl = inl.ravel().astype(bool)
         k = int(inl.sum())
         if k < c.min_inliers:
             return None, k, math.inf
+        X = np.column_stack([src[inl], np.ones(k, np.float32)]).astype(float)
+        A = np.linalg.lstsq(X, dst[inl].astype(float), rcond=None)[0].T
         # The residual says whether one affine map explains the inliers.
         res = _affine_apply(A, src[inl]) - dst[inl]
         return A, k, float(np.sqrt((res**2).sum(axis=1).mean()))
