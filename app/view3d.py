@@ -243,11 +243,19 @@ class BenchView:
         rig, scene = self.rig, self.server.scene
         scene.set_up_direction("-y")  # bench w_y points down
         # No shadow maps (viser's default lights cast them: a depth pass per light and
-        # frame). On a PC without a GPU the browser draws the view's WebGL frames on the
-        # CPU the page needs: its GPU process took 0.38 core with them, 0.30 without, 0.12
-        # for the page alone (idle console). The environment map stays: without it the
-        # textured tissue renders black.
+        # frame), and no environment map: on a PC without a GPU the browser draws the
+        # view's WebGL frames on the CPU the page needs. Its GPU process took 0.38 core with
+        # shadows, 0.30 without, 0.12 for the page alone (idle console). The environment
+        # map (an HDR image prefiltered by the client, PMREM, and the physical shaders'
+        # compilation, all in software) held the GPU process at 1.2-1.5 cores for ~10 s
+        # after the view connected: the image panes at 21-24 fps, with a second below 4.
+        # Lit by ambient and hemisphere lights instead (the textured tissue looks the
+        # same): 26-28 fps, never below 14 in a second (2026-12-21, two rounds each).
         scene.configure_default_lights(enabled=True, cast_shadow=False)
+        scene.configure_environment_map(None)
+        scene.add_light_ambient("/lights/ambient", intensity=0.6)
+        scene.add_light_hemisphere("/lights/hemisphere", sky_color=(255, 255, 255),
+                                   ground_color=(120, 110, 110), intensity=1.2)
         scene.add_frame("/world", axes_length=5 * SCALE, axes_radius=0.15 * SCALE,
                         origin_radius=0.3 * SCALE)
         self.frustums: dict[str, viser.CameraFrustumHandle] = {}
