@@ -454,17 +454,31 @@ def test_target_list_and_undo(page, server: ConsoleServer):
     page.click("#btn-undo")  # drops the last local point, nothing sent
     page.wait_for_function("window.consoleDebug.state().targetList.points.length === 2")
     assert server.get("/api/state")["pending_goals"] == 0
-    page.click("#btn-visit")
-    # (pending_goals is the loop's live count, targets come from its last record)
-    st = wait_until(lambda: (s := server.get("/api/state"))["pending_goals"] == 2
-                    and s["targets"]["left"] is not None and s, 5.0, what="two queued targets")
-    assert dist(uv(st["targets"]["left"]), LIST_TARGETS_UV[0]) < 1.0
-    page.click("#btn-undo")  # nothing drawn: drops the last queued goal on the server
-    wait_until(lambda: server.get("/api/state")["pending_goals"] == 1, 5.0,
-               what="one goal after undo")
-    page.click("#btn-clear")
-    wait_until(lambda: server.get("/api/state")["pending_goals"] == 0, 5.0,
-               what="no goals after clear")
+    # A low gain, so that the first target is still being approached when the undo below
+    # reaches the server (at the default gain it is reached within a second, sooner than
+    # a click and a poll take on a loaded machine: the undo then dropped the only goal
+    # left, the second, and the count below was 0).
+    client = page_client(page)
+    gain = server.get("/api/config")["gain"]
+    server.patch("/api/config", {"gain": 0.05}, client=client)
+    try:
+        page.click("#btn-visit")
+        # (pending_goals is the loop's live count, targets come from its last record)
+        st = wait_until(lambda: (s := server.get("/api/state"))["pending_goals"] == 2
+                        and s["targets"]["left"] is not None and s, 5.0,
+                        what="two queued targets")
+        assert dist(uv(st["targets"]["left"]), LIST_TARGETS_UV[0]) < 1.0
+        page.click("#btn-undo")  # nothing drawn: drops the last queued goal on the server
+        st = wait_until(lambda: (s := server.get("/api/state"))["pending_goals"] == 1 and s,
+                        5.0, what="one goal after undo")
+        assert st["servo"] != "converged", "the first target was reached too soon"
+        assert dist(uv(st["targets"]["left"]), LIST_TARGETS_UV[0]) < 1.0, \
+            "the first target stays, the second was dropped"
+        page.click("#btn-clear")
+        wait_until(lambda: server.get("/api/state")["pending_goals"] == 0, 5.0,
+                   what="no goals after clear")
+    finally:
+        server.patch("/api/config", {"gain": gain}, client=client)
 
 
 def test_mono_mode_hides_right_pane(page, server: ConsoleServer):
