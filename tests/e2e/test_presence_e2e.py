@@ -99,7 +99,7 @@ def heartbeat_gaps(page, server: ConsoleServer) -> tuple[str, dict]:
         page.evaluate("window.consoleDebug.heartbeatGaps()")
 
 
-def _xfail_if_link_starved(server: ConsoleServer, watch, t_start: float) -> None:
+def _xfail_if_link_starved(page, server: ConsoleServer, watch, t_start: float) -> None:
     """Presence lapsed while the page was visible because the heartbeats reached the server
     more than 300 ms apart: on this 2-core machine a busy core plus Chromium's software
     rendering starve the page's worker or the console (open issue 11: the loop and its I/O
@@ -109,9 +109,14 @@ def _xfail_if_link_starved(server: ConsoleServer, watch, t_start: float) -> None
         return
     gaps = server.get(f"/api/presence?since={t_start}")
     if gaps["max_gap_ms"] is not None and gaps["max_gap_ms"] > MAX_GAP_MS:
+        # Where they were late: the worker's own send gaps (since the test's reset) say
+        # whether the page sent them late or the server received them late.
+        sent = page.evaluate("window.consoleDebug.heartbeatGaps()")
+        sent = "unknown" if not sent else (f"up to {sent['max']:.0f} ms apart (p99 "
+                                           f"{sent['p99']:.0f} ms, {sent['n']} beats)")
         pytest.xfail(f"issue 11: heartbeat gaps at the server up to {gaps['max_gap_ms']:.0f}"
-                     f" ms (p99 {gaps['p99_gap_ms']:.0f} ms) with a core busy: presence "
-                     f"lapsed {len(watch.events)} time(s)")
+                     f" ms (p99 {gaps['p99_gap_ms']:.0f} ms) with a core busy; the page's "
+                     f"worker sent them {sent}: presence lapsed {len(watch.events)} time(s)")
 
 
 def test_twenty_clicks_reach_the_pixel_with_a_busy_core(page, server: ConsoleServer,
@@ -159,11 +164,11 @@ def test_twenty_clicks_reach_the_pixel_with_a_busy_core(page, server: ConsoleSer
                                  f")") from None
         assert st["targets"]["right"] is not None, "stereo: the match is set"
         reached.append((p, dist(uv(st["spots"]["left"]), p), time.monotonic() - t0))
-        _xfail_if_link_starved(server, watch, t_start)
+        _xfail_if_link_starved(page, server, watch, t_start)
         assert watch.events == [], f"presence lost while the page was visible: {watch.events}"
     elapsed = time.monotonic() - t_start
     st = watch.poll()
-    _xfail_if_link_starved(server, watch, t_start)
+    _xfail_if_link_starved(page, server, watch, t_start)
     assert watch.events == [], f"presence lost while the page was visible: {watch.events}"
     assert watch.holders == {client}, f"the lease changed hands: {watch.holders}"
     assert st["laser"] == "standby" and st["faults"] == [], st
