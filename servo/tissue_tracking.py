@@ -51,7 +51,7 @@ class TrackingConfig:
         (``cv2.goodFeaturesToTrack``), within ``radius_px`` of what was drawn.
     min_distance_px : least distance between two of them.
     win_px, levels : the Lucas-Kanade window and pyramid levels (up to 2**levels * win / 2
-        px of motion between the reference and a frame is found: about 110 px; a search,
+        px of motion between the reference and a frame is found: about 120 px; a search,
         :meth:`ImageTracker.recover`, is bounded by its 90 px crop, 4.5 mm).
         15 px and 32 features: the same accuracy as 21 px and 48 (``tools.motion_benchmark``:
         0.011 mm RMS held, 0.006 mm on a path) at three quarters of the time.
