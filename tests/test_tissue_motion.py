@@ -188,6 +188,40 @@ def test_an_anchor_needs_texture_around_it():
     assert tracker.anchor({"left": np.array([320.0, 240.0 + 190.0])}).ok  # the tissue beside
 
 
+def test_the_local_map_is_the_fit_of_the_inliers_and_leaves_the_outliers_out():
+    """The anchor's affine map (RANSAC's inliers, then their least-squares fit) against
+    the map the features were moved by, and against OpenCV's own Levenberg-Marquardt
+    refinement of the same data."""
+    import cv2
+
+    from servo.tissue_tracking import ImageTracker
+
+    bench = _moving_bench()
+    bench.laser_on = False
+    grey = cv2.cvtColor(bench.cameras.grab()["left"].image, cv2.COLOR_BGR2GRAY)
+    tr = ImageTracker(grey, np.array([[320.0, 240.0]]), 0.0)
+    n = len(tr.ref_pts)
+    assert n >= 20
+    rng = np.random.default_rng(7)
+    A_true = np.array([[1.012, 0.031, 4.2], [-0.027, 0.991, -3.1]])
+    now = tr.ref_pts @ A_true[:, :2].T + A_true[:, 2] + rng.normal(0, 0.05, (n, 2))
+    outliers = rng.choice(n, 5, replace=False)
+    now[outliers] += rng.uniform(4, 9, (5, 2)) * rng.choice([-1, 1], (5, 2))
+    tr.pts = now.astype(np.float32)
+    tr.good[:] = True
+    A, k, rms = tr.local_map()
+    assert k == n - 5  # exactly the moved-away features left out
+    inl = np.setdiff1d(np.arange(n), outliers)
+    ref = tr.ref_pts[inl].astype(float)
+    # within the sensor noise of the map that moved them, over the anchor's features
+    err = np.abs(ref @ (A - A_true)[:, :2].T + (A - A_true)[:, 2]).max()
+    assert err < 0.05, err
+    assert 0.03 < rms < 0.1  # the noise's RMS (0.05 * sqrt(2) per point, less the fit's 6)
+    A_lm, _ = cv2.estimateAffine2D(tr.ref_pts[inl], tr.pts[inl], method=cv2.LMEDS,
+                                   refineIters=10)
+    assert np.abs(ref @ (A - A_lm)[:, :2].T + (A - A_lm)[:, 2]).max() < 1e-3
+
+
 def test_tracking_config_refuses_bad_values():
     with pytest.raises(ValueError, match="radius_px"):
         TrackingConfig(radius_px=-1.0)
