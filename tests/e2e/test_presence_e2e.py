@@ -296,8 +296,9 @@ def test_3d_toggle_remembered_and_panes_keep_their_frame_rate(page, server: Cons
     # The panes' and plots' rates with the 3D view open (measured first, above): the goal
     # is 25 fps, and plots that keep updating (they are redrawn at most every 40 ms,
     # PLOT_MIN_MS: 20 redraws/s at a 60 Hz display; at least 15/s here). On this 2-core
-    # machine without a GPU the view's WebGL frames are drawn by the CPU too: 18-23 fps
-    # open against 25-30 collapsed: reported, not passed.
+    # machine without a GPU the view's WebGL frames are drawn by the CPU too, and this
+    # measure falls in the view's first seconds: 17-20 fps open against 23-30 collapsed in
+    # most runs (README): reported, not passed.
     if fps["left"] < 25 or fps["right"] < 25 or plots < 15:
         pytest.xfail(f"pane fps {fps} and plots {plots:.1f}/s with the 3D view open "
                      f"(collapsed: {fps_c}, {plots_c:.1f}/s): below 25 fps on this machine")
