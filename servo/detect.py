@@ -62,6 +62,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from .spot_background import BackgroundConfig, SpotBackground
+
 __all__ = ["DetectorConfig", "Spot", "SpotDetector", "exposure_advice"]
 
 # OpenCV flood-fill flags (4-connected, fixed range; mask only / fill) and the MAD-to-sigma
@@ -163,6 +165,10 @@ class DetectorConfig:
     # the pixel counts as saturated); the early gate keeps clear of it (a strong spot's
     # near-white core is noisy).
     clipped_level: float = 250.0
+    # A learned background (``learn_background``) is used for a window only if its border
+    # residual is under this many times the sensor noise seen against it before (else the
+    # tissue moved since it was learned).
+    learned_misfit: float = 1.25
     early_clip_level: float = 230.0
     # Pixels this dark are outside the aperture (lit tissue is far brighter, even in a
     # vessel); a window border with more than this fraction of them is rejected.
@@ -323,6 +329,13 @@ class SpotDetector:
         Half size of the tracking search window (px).
     max_candidates : int, optional
         Maximum number of full-frame candidates measured per frame (bounds the worst-case time).
+    learn_background : bool, optional
+        Learn the tissue around the tracked spot from the frames in which the spot was
+        elsewhere, and measure against it instead of the border plane where it fits better
+        (:mod:`servo.spot_background`; texture under the spot then no longer biases it).
+        Learned by :meth:`detect` only; for one camera looking at one scene.
+    background_config : BackgroundConfig, optional
+        Its tuning.
 
     Raises
     ------
@@ -343,6 +356,8 @@ class SpotDetector:
         bayer: str | None = None,
         white_level: float | None = None,
         config: DetectorConfig | None = None,
+        learn_background: bool = False,
+        background_config: BackgroundConfig | None = None,
         **options: float,
     ) -> None:
         if channel is not None and (_not_int(channel) or channel not in (0, 1, 2)):
@@ -351,6 +366,8 @@ class SpotDetector:
             raise ValueError(f"bayer must be None or one of {sorted(_BAYER)}, got {bayer!r}")
         if white_level is not None:
             _check_real("white_level", white_level, low=1e-6)
+        if not isinstance(learn_background, bool):
+            raise ValueError(f"learn_background must be a bool, got {learn_background!r}")
         if config is not None and not isinstance(config, DetectorConfig):
             raise ValueError(f"config must be a DetectorConfig, got {type(config).__name__}")
         unknown = sorted(set(options) - set(_PUBLIC_OPTIONS))
@@ -374,6 +391,8 @@ class SpotDetector:
         self._half_max_px = math.ceil(self.config.window_sigmas * major_px) + self.config.ring_px
         self._last: Spot | None = None
         self._motion = (0.0, 0.0)  # last frame-to-frame displacement of the track (px)
+        self.background: SpotBackground | None = SpotBackground(background_config) \
+            if learn_background else None
 
     @property
     def min_contrast(self) -> float:
@@ -441,8 +460,10 @@ class SpotDetector:
         signal, colour = self._prepare(image)
         spot = None
         last = self._last
+        predicted = False
         if last is not None:
             spot = self._predicted(signal, colour, last)
+            predicted = spot is not None
             if spot is None:
                 centre = (round(last.u), round(last.v), self.roi_half_px)
                 hint = (last.sigma_major_px, last.size_px, last.amplitude)
@@ -453,6 +474,11 @@ class SpotDetector:
         if spot is not None and last is not None:
             self._motion = (spot.u - last.u, spot.v - last.v)
         self._last = spot
+        if predicted and self.background is not None:
+            # Only from a spot found where its track said: a re-acquired spot may be a
+            # false one, and learning around it would learn the true spot as tissue.
+            self.background.learn(signal, spot.u, spot.v, sigma_px=spot.sigma_major_px,
+                                  noise=spot.noise)
         return spot
 
     def _predicted(self, signal: np.ndarray, colour: np.ndarray | None, last: Spot) -> Spot | None:
@@ -802,10 +828,19 @@ class SpotDetector:
         s = signal[y0:y1, x0:x1].astype(np.float32, order="C")
         rows, cols = s.shape
         geometry = _geometry(rows, cols, self.config.ring_px)
+        learned = None if self.background is None else self.background.window(
+            x0, y0, x1, y1, signal.shape)
+        raw = None if learned is None else s.copy()
         background = _subtract_background(self.config, s, geometry)
         if background is None:
             return None, False
         noise, level = background
+        headroom = None  # the least a clipped pixel rose above the learned tissue
+        if raw is not None:
+            against = self._against_learned(raw, learned, geometry, noise, lo_frac)
+            if against is not None:
+                s, noise, headroom, offset = against
+                level = float(learned[min(v - y0, rows - 1), min(u - x0, cols - 1)]) + offset
         peak, px, py = _core_peak(self.config, s, u - x0, v - y0)
         if peak < self.min_contrast or peak < self.config.min_snr * noise:
             return None, False
@@ -817,6 +852,8 @@ class SpotDetector:
                 return None, False  # cheap early exit for most white highlights
         lo = max(lo_frac * peak, self.config.lo_noise_sigmas * noise)
         hi = self.config.hi_frac * peak
+        if headroom is not None:
+            hi = min(hi, headroom)
         blob, area, box = _low_blob(s, (px, py), peak, lo)
         weighted = None if _touches(self.config, box, s.shape) else _clipped(s, blob, box, lo, hi)
         asymmetry = math.inf if weighted is None else _skewness(weighted[3])
@@ -871,6 +908,43 @@ class SpotDetector:
             contrast=peak / max(level, 1.0),
         )
         return spot, False
+
+    def _against_learned(
+        self,
+        raw: np.ndarray,
+        learned: np.ndarray,
+        geometry: _Geometry,
+        plane_noise: float,
+        lo_frac: float,
+    ) -> tuple[np.ndarray, float, float | None, float] | None:
+        """The window ``raw`` (consumed) less the tissue learned under it
+        (:mod:`servo.spot_background`) and a residual plane: ``(signal, noise, headroom,
+        residual level at the centre)``, or None to keep the plane.
+
+        Used when it fits the border better than the plane did (``plane_noise``) and about
+        as well as it fitted before (``learned_misfit``; else the tissue moved since).  A
+        clipped pixel only says "at least its headroom" over the learned tissue, and bright
+        tissue leaves less: clipped pixels are set to the largest headroom (a flat top at
+        full weight) and ``headroom`` (the least) caps the weights' top level, so that tissue
+        under a saturated core does not tilt them; too little headroom: the plane.
+        """
+        cfg = self.config
+        clipped = raw >= cfg.clipped_level
+        raw -= learned
+        fit = _subtract_background(cfg, raw, geometry, check_black=False)
+        known_noise = self.background.noise_estimate
+        if fit is None or fit[0] >= plane_noise or (
+                known_noise is not None and fit[0] >= cfg.learned_misfit * known_noise):
+            return None
+        noise = fit[0]
+        headroom = None
+        if clipped.any():
+            top, headroom = float(raw[clipped].max()), float(raw[clipped].min())
+            if headroom < 2.0 * max(lo_frac * top, cfg.lo_noise_sigmas * noise):
+                return None
+            raw[clipped] = top
+        self.background.note_noise(noise)
+        return raw, noise, headroom, fit[1]
 
     def _saturation(
         self, signal: np.ndarray, origin: tuple[int, int], inside: np.ndarray, area: int
@@ -1201,7 +1275,7 @@ def _median_rows(a: np.ndarray) -> list[float]:
 
 
 def _subtract_background(
-    cfg: DetectorConfig, s: np.ndarray, geometry: _Geometry
+    cfg: DetectorConfig, s: np.ndarray, geometry: _Geometry, *, check_black: bool = True
 ) -> tuple[float, float] | None:
     """Subtract the border plane from ``s`` in place; return (noise sigma, level at centre).
 
@@ -1212,7 +1286,8 @@ def _subtract_background(
     vessel or a highlight crossing part of the border does not tilt it.  When a strip is
     mostly covered (a streak along it, a black region) the four medians disagree; then the
     planes through each three of them are tried, and the best is kept if clearly better.
-    The noise is the robust spread of the border residual.
+    The noise is the robust spread of the border residual.  ``check_black=False`` skips the
+    black-region test (for a residual after a learned background, whose levels are ~0).
     """
     flat = s.ravel()
     if geometry.strips is not None:
@@ -1221,7 +1296,7 @@ def _subtract_background(
         top, bottom = _median_rows(flat[geometry.strips_tb])
         left, right = _median_rows(flat[geometry.strips_lr])
     ring = flat[geometry.ring]
-    if float(ring.min()) <= cfg.black_level:
+    if check_black and float(ring.min()) <= cfg.black_level:
         # A corner grazing the aperture edge is harmless (medians); more is not.
         if np.count_nonzero(ring <= cfg.black_level) > cfg.max_black_frac * ring.size:
             return None

@@ -93,7 +93,10 @@ class LoopConfig:
     under it for ``settle_iterations`` consecutive periods. ``mono_jacobian``: the mono
     geodesic law's image model, ``"adaptive"`` (:class:`AdaptiveMonoGeodesicLaw`, straight
     image paths despite the camera-pivot parallax) or ``"rotation"`` (the paper's
-    :class:`MonoGeodesicLaw`)."""
+    :class:`MonoGeodesicLaw`). ``learn_background``: the spot detectors learn the tissue
+    under the spot from the frames in which it was elsewhere (:mod:`servo.spot_background`),
+    so texture under a moving spot does not bias it; not with tissue ``tracking`` (moving
+    tissue is not where it was learned)."""
 
     mode: Mode = "stereo"
     law: LawName = "geodesic"
@@ -102,8 +105,11 @@ class LoopConfig:
     settle_iterations: int = 10
     period_s: float = 0.002
     mono_jacobian: Literal["adaptive", "rotation"] = "adaptive"
+    learn_background: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.learn_background, bool):
+            raise ValueError(f"learn_background must be a bool, got {self.learn_background!r}")
         if self.mono_jacobian not in ("adaptive", "rotation"):
             raise ValueError(f"mono_jacobian must be 'adaptive' or 'rotation', got "
                              f"{self.mono_jacobian!r}")
@@ -233,7 +239,9 @@ class ServoLoop:
         self._health_q: np.ndarray | None = None  # mirror angles at the previous step
         self.config = config or LoopConfig()
         self.camera_names = list(bench.cameras.camera_names)
-        self._detectors = {c: SpotDetector() for c in self.camera_names}
+        # The learned tissue assumes it stays put in the image: not with tissue tracking.
+        learn = self.config.learn_background and tracking is None
+        self._detectors = {c: SpotDetector(learn_background=learn) for c in self.camera_names}
         self._detect = detect or (lambda c, img: self._detectors[c].detect(img))
         self._K = {c: np.asarray(bench.cameras.intrinsics(c), float) for c in self.camera_names}
         self._Kinv = {c: np.linalg.inv(K) for c, K in self._K.items()}

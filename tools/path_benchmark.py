@@ -1,6 +1,6 @@
 """Path-following benchmark on the simulated bench; prints one strict JSON object.
 
-    python -m tools.path_benchmark [--quick] [--no-render] [--seed N]
+    python -m tools.path_benchmark [--quick] [--no-render] [--no-learn] [--seed N]
 
 Random paths the tests do not know (seeded): *smooth* (random Fourier curves) and
 *cornered* (random polylines and stars), drawn in the left image, followed in mono and
@@ -156,13 +156,13 @@ class _MonoView:
 def run_path(bench: SimulatedBench, cal, mode: str, left_px: np.ndarray,
              truth: tuple[np.ndarray, np.ndarray, np.ndarray], *,
              speed_px_s: float | None = None, speed_mm_s: float | None = None,
-             law: str = "geodesic", gain: float = 10.0) -> dict:
+             law: str = "geodesic", gain: float = 10.0, learn_background: bool = True) -> dict:
     """Follow one path; the statistics of :mod:`the module docstring <tools.path_benchmark>`."""
     right_px, mm, qs = truth
     bench.driver.command_angles(qs[0])
     bench.settle(0.05)
     loop_bench = _MonoView(bench) if mode == "mono" else bench
-    cfg = LoopConfig(mode=mode, law=law, gain=gain)
+    cfg = LoopConfig(mode=mode, law=law, gain=gain, learn_background=learn_background)
     loop = ServoLoop(loop_bench, bench.rig.steering, calibration=cal, config=cfg)
     paths = {"left": left_px} if mode == "mono" else {"left": left_px, "right": right_px}
     K = bench.intrinsics("left")
@@ -301,7 +301,8 @@ def _summary(runs: list[dict]) -> dict:
 
 
 def run_benchmark(*, quick: bool = False, render: bool = True, seed: int = 2024,
-                  modes: Sequence[str] = ("mono", "stereo")) -> dict:
+                  modes: Sequence[str] = ("mono", "stereo"), learn_background: bool = True
+                  ) -> dict:
     t0 = time.perf_counter()
     rc = RenderConfig() if render else None
     bench = SimulatedBench(render=rc)
@@ -314,7 +315,8 @@ def run_benchmark(*, quick: bool = False, render: bool = True, seed: int = 2024,
     for kind, items in paths.items():
         for mode in modes:
             for speed in ({"speed_px_s": 100.0}, {"speed_mm_s": 10.0}):
-                runs = [run_path(bench, cal, mode, p, tr, **speed) for p, tr in items]
+                runs = [run_path(bench, cal, mode, p, tr, learn_background=learn_background,
+                                 **speed) for p, tr in items]
                 unit = "px/s" if "speed_px_s" in speed else "mm/s"
                 rows.append({"class": kind, "mode": mode,
                              "speed": f"{next(iter(speed.values())):g} {unit}",
@@ -322,6 +324,7 @@ def run_benchmark(*, quick: bool = False, render: bool = True, seed: int = 2024,
     return {
         "benchmark": "path_following",
         "rendered": render,
+        "learn_background": learn_background,
         "noise_sigma": rc.noise_sigma if rc else None,
         "seed": seed,
         "gain_per_s": 10.0,
@@ -342,8 +345,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-render", action="store_true",
                     help="exact spot pixels instead of rendered images and the detector")
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--no-learn", action="store_true",
+                    help="the spot detectors without the learned tissue background "
+                         "(LoopConfig.learn_background=False), for comparison")
     args = ap.parse_args(argv)
-    out = run_benchmark(quick=args.quick, render=not args.no_render, seed=args.seed)
+    out = run_benchmark(quick=args.quick, render=not args.no_render, seed=args.seed,
+                        learn_background=not args.no_learn)
     print(json.dumps(out, allow_nan=False))
     return 0 if all(math.isfinite(r["cross_track_max_px"]) for r in out["rows"]) else 1
 
