@@ -222,3 +222,27 @@ def test_the_loop_learns_only_without_tissue_tracking():
     moving = ServoLoop(bench, bench.rig.steering, calibration=cal,
                        tracking=TissueTracker(("left", "right")))
     assert all(d.background is None for d in moving._detectors.values())
+
+
+def test_a_cornered_path_on_rendered_tissue_is_followed_at_its_speed():
+    """The loop (mono, rendered bench: textured tissue, noise, the detector) on a zig-zag of
+    the test's own: with the learned tissue the speed over every cruise interval (slope of
+    the true spot's progress) is within 1 % (0.7 % measured) and the cross-track mean is
+    about half of the plane's (0.030 against 0.056 px)."""
+    from servo.sim import SimulatedBench
+    from servo.sim.render import RenderConfig
+    from tools.path_benchmark import run_path, truth_for_path
+
+    bench = SimulatedBench(render=RenderConfig())
+    cal = bench.calibrate()
+    c = bench.ideal_spots()["left"] + np.array([-25.0, 10.0])
+    zig = c + np.array([[0, 0], [30, -20], [60, 0], [90, -20], [120, 0]], float) * 0.8
+    truth = truth_for_path(bench, zig)
+    assert truth is not None
+    runs = {learn: run_path(bench, cal, "mono", zig, truth, speed_px_s=100.0,
+                            learn_background=learn) for learn in (True, False)}
+    learned, plane = runs[True], runs[False]
+    assert learned["speed_error_fit_max"] < 0.01, (learned, plane)
+    assert learned["cross_track_mean_px"] < 0.04, learned
+    assert learned["cross_track_mean_px"] < 0.7 * plane["cross_track_mean_px"], (learned, plane)
+    assert learned["cross_track_max_px"] < 0.25, learned

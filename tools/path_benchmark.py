@@ -16,12 +16,18 @@ Each run first servos to the path's start (a point goal), then follows the path
 
 - cross-track error: distance of the true spot pixel to the left path (px), and of the true
   tissue point to the tissue polyline (mm), over the whole time the path runs;
-- speed error: over each interval where the path's profile cruises (outside the deliberate
-  slow-downs at the ends and corners, :meth:`servo.timing.SpeedProfile.nominal_intervals`)
-  lasting at least 0.1 s, the true spot's progress along the path divided by the time,
-  against the nominal speed (px/s, or mm/s on the tissue); the worst interval is reported.
-  ``speed_error_fit_max_pct``: the same intervals' speed as the least-squares slope of the
-  progress over time (a sustained speed error, without the jitter of the two end points).
+- speed error, ``speed_error_fit_max_pct``: over each interval where the path's profile
+  cruises (outside the deliberate slow-downs at the ends and corners,
+  :meth:`servo.timing.SpeedProfile.nominal_intervals`) lasting at least 0.1 s, the
+  least-squares slope of the true spot's progress along the path over time, against the
+  nominal speed (px/s, or mm/s on the tissue); the worst interval is reported;
+- the two-point figure of the same intervals, ``speed_error_max_pct`` (worst) and
+  ``speed_error_mean_pct`` (time-weighted mean): the progress between the interval's first
+  and last instant over the time; on a 0.1 s interval, 0.1 px of position at either end
+  is 1 %.
+
+``--no-learn`` runs the spot detectors without the learned tissue background
+(:mod:`servo.spot_background`), as they were before it.
 """
 
 from __future__ import annotations
