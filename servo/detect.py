@@ -333,7 +333,9 @@ class SpotDetector:
         Learn the tissue around the tracked spot from the frames in which the spot was
         elsewhere, and measure against it instead of the border plane where it fits better
         (:mod:`servo.spot_background`; texture under the spot then no longer biases it).
-        Learned by :meth:`detect` only; for one camera looking at one scene.
+        Learned by :meth:`detect` only (from spots found where their track predicted
+        them), kept across :meth:`reset`; ``detector.background.reset()`` forgets it.  For
+        one camera looking at one scene.
     background_config : BackgroundConfig, optional
         Its tuning.
 

@@ -23,9 +23,10 @@ the spot's motion, not the frame rate.
 
 How it is used. The detector subtracts the learned background from a measurement window
 only when every pixel of the window is known *and* the result fits the window's border
-better than the plane does (a smaller robust residual): moving tissue, a changed exposure
-or a new scene make the learned background worse than the plane, and the plane is used,
-as without it. A spot that stands still never uncovers its own window: it is measured
+better than the plane does (a smaller robust residual) and about as well as it did before
+(``DetectorConfig.learned_misfit`` times :attr:`SpotBackground.noise_estimate`): moving
+tissue, a changed exposure or a new scene make the learned background fit worse, and the
+plane is used, as without it. A spot that stands still never uncovers its own window: it is measured
 with the plane, as before.
 
 Frames: the arrays are the detector's signal channel (H, W), float grey levels 0..255;
@@ -195,8 +196,10 @@ class SpotBackground:
             mid = misfit.size // 2
             if float(np.partition(misfit, mid)[mid]) > 0.674 * cfg.changed_sigmas * noise:
                 # The known tissue here no longer matches (it moved, the exposure or the
-                # scene changed): start again here.
+                # scene changed): start again here, the noise seen against it too (a new
+                # gain may have changed it).
                 count[...] = 0
+                self.noise_estimate = None
         take = delta < cfg.reject_sigmas * noise
         take |= count == 0
         take &= outside
