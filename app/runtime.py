@@ -115,6 +115,9 @@ class ConsoleOptions:
     # Anchor targets, paths and zones to the tissue (servo.tissue_tracking): "auto" is on
     # when the simulated tissue moves (--tissue-motion), off on still or real benches.
     tissue_tracking: Literal["auto", "on", "off"] = "auto"
+    # The spot detectors learn the tissue under a moving spot (servo.spot_background); off
+    # for a bench whose tissue moves without tissue tracking.
+    learn_background: bool = True
 
 
 class Console:
@@ -160,7 +163,8 @@ class Console:
             if opts.max_fluence_j_cm2 is not None:
                 raise ValueError(f"max_fluence_j_cm2: {self.dose_problem}")
         self.loop = ServoLoop(self.bench, calibration=self.calibration,
-                              config=LoopConfig(mode=opts.mode, period_s=opts.period_s),
+                              config=LoopConfig(mode=opts.mode, period_s=opts.period_s,
+                                                learn_background=opts.learn_background),
                               safety=self.safety, clock=time.monotonic, health=self.health,
                               dose=self.dose, tracking=self._tissue_tracker(opts))
         self.recorder: SessionRecorder | None = None

@@ -124,6 +124,8 @@ def test_console_recording_and_dose_options_are_parsed():
             args.max_fluence_j_cm2) == (3, 4.0, 0.3, 250.0)
     args = parse_args(["--period-ms", "1", "--loop-process", "--loop-watchdog-ms", "50"])
     assert (args.period_ms, args.loop_process, args.loop_watchdog_ms) == (1.0, True, 50.0)
+    assert parse_args([]).no_learn_background is False
+    assert parse_args(["--no-learn-background"]).no_learn_background is True
 
 
 def test_motion_benchmark_prints_json():

@@ -246,3 +246,18 @@ def test_a_cornered_path_on_rendered_tissue_is_followed_at_its_speed():
     assert learned["cross_track_mean_px"] < 0.04, learned
     assert learned["cross_track_mean_px"] < 0.7 * plane["cross_track_mean_px"], (learned, plane)
     assert learned["cross_track_max_px"] < 0.25, learned
+
+
+def test_the_console_learns_unless_told_not_to():
+    from app.runtime import Console, ConsoleOptions
+
+    on = Console(ConsoleOptions(images=False))
+    off = Console(ConsoleOptions(images=False, learn_background=False))
+    try:
+        assert all(d.background is not None for d in on.loop._detectors.values())
+        assert all(d.background is None for d in off.loop._detectors.values())
+        with pytest.raises(ValueError, match="learn_background"):
+            Console(ConsoleOptions(images=False, learn_background="no"))
+    finally:
+        on.stop()
+        off.stop()
