@@ -624,6 +624,7 @@ class Console:
             "fire_conditions": snap["fire_conditions"],
             "zones": self.loop.zones.to_json(),
             "tissue_tracking": self.loop.tracking is not None,
+            "learn_background": self.loop.learns_background,
             "anchors": snap["anchors"],
             "presence": self.heartbeats.summary(),
             "cameras": self.camera_health(),

@@ -479,6 +479,12 @@ class ServoLoop:
         self.interlock.update(self.clock(), self.interlock.conditions)
         return state
 
+    @property
+    def learns_background(self) -> bool:
+        """Whether the spot detectors learn the tissue under the spot
+        (``LoopConfig.learn_background``; never with tissue tracking)."""
+        return any(d.background is not None for d in self._detectors.values())
+
     def heartbeat(self, fire: bool) -> None:
         """Operator presence (every 100 ms from the page); ``fire``: hold-to-fire pressed."""
         self.interlock.heartbeat(self.clock(), fire)

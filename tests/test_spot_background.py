@@ -256,6 +256,8 @@ def test_the_console_learns_unless_told_not_to():
     try:
         assert all(d.background is not None for d in on.loop._detectors.values())
         assert all(d.background is None for d in off.loop._detectors.values())
+        assert on.state()["learn_background"] is True
+        assert off.state()["learn_background"] is False
         with pytest.raises(ValueError, match="learn_background"):
             Console(ConsoleOptions(images=False, learn_background="no"))
     finally:
