@@ -93,10 +93,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--tissue-tracking", choices=["auto", "on", "off"], default="auto",
                     help="anchor targets, paths and zones to the tissue by its texture "
                          "(auto: on when the simulated tissue moves)")
-    ap.add_argument("--no-learn-background", action="store_true",
-                    help="the spot detectors do not learn the tissue under a moving spot "
-                         "(on by default, except with tissue tracking; turn it off for "
-                         "tissue that moves without tissue tracking)")
+    ap.add_argument("--learn-background", choices=["auto", "on", "off"], default="auto",
+                    help="the spot detectors learn the tissue under a moving spot, for "
+                         "still tissue (auto: on on the simulated bench without tissue "
+                         "motion; never with tissue tracking)")
     ap.add_argument("--token", default=os.environ.get("LASER_CONSOLE_TOKEN"),
                     help="access token (default: $LASER_CONSOLE_TOKEN, else a random one)")
     ap.add_argument("--db", default=None,
@@ -247,7 +247,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         image_codec=args.image_codec, max_sessions_gb=args.max_sessions_gb or None,
         power_w=args.power_w, spot_diameter_mm=args.spot_diameter_mm,
         max_fluence_j_cm2=args.max_fluence_j_cm2, tissue_tracking=args.tissue_tracking,
-        learn_background=not args.no_learn_background)
+        learn_background=args.learn_background)
     if not args.loop_process:
         console = Console(options, bench=_open(args))
     else:

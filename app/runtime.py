@@ -115,9 +115,10 @@ class ConsoleOptions:
     # Anchor targets, paths and zones to the tissue (servo.tissue_tracking): "auto" is on
     # when the simulated tissue moves (--tissue-motion), off on still or real benches.
     tissue_tracking: Literal["auto", "on", "off"] = "auto"
-    # The spot detectors learn the tissue under a moving spot (servo.spot_background); off
-    # for a bench whose tissue moves without tissue tracking.
-    learn_background: bool = True
+    # The spot detectors learn the tissue under a moving spot (servo.spot_background):
+    # "auto" is on where the tissue is known to stay still (the simulated bench without
+    # --tissue-motion), off on real benches; never with tissue tracking.
+    learn_background: Literal["auto", "on", "off"] = "auto"
 
 
 class Console:
@@ -164,7 +165,7 @@ class Console:
                 raise ValueError(f"max_fluence_j_cm2: {self.dose_problem}")
         self.loop = ServoLoop(self.bench, calibration=self.calibration,
                               config=LoopConfig(mode=opts.mode, period_s=opts.period_s,
-                                                learn_background=opts.learn_background),
+                                                learn_background=self._learns(opts)),
                               safety=self.safety, clock=time.monotonic, health=self.health,
                               dose=self.dose, tracking=self._tissue_tracker(opts))
         self.recorder: SessionRecorder | None = None
@@ -354,6 +355,15 @@ class Console:
             self._warn(f"servo loop late ({self.loop.last_overrun}): mirror held one step")
         self._record(tel)
         return tel
+
+    def _learns(self, opts: ConsoleOptions) -> bool:
+        if opts.learn_background not in ("auto", "on", "off"):
+            raise ValueError(f"learn_background must be 'auto', 'on' or 'off', got "
+                             f"{opts.learn_background!r}")
+        sim = self.opened.sim
+        # Moving tissue slides under the spot between the frames it was learned from.
+        return opts.learn_background == "on" or (
+            opts.learn_background == "auto" and sim is not None and not sim.tissue_moves)
 
     def _tissue_tracker(self, opts: ConsoleOptions) -> TissueTracker | None:
         if opts.tissue_tracking not in ("auto", "on", "off"):

@@ -124,8 +124,8 @@ def test_console_recording_and_dose_options_are_parsed():
             args.max_fluence_j_cm2) == (3, 4.0, 0.3, 250.0)
     args = parse_args(["--period-ms", "1", "--loop-process", "--loop-watchdog-ms", "50"])
     assert (args.period_ms, args.loop_process, args.loop_watchdog_ms) == (1.0, True, 50.0)
-    assert parse_args([]).no_learn_background is False
-    assert parse_args(["--no-learn-background"]).no_learn_background is True
+    assert parse_args([]).learn_background == "auto"
+    assert parse_args(["--learn-background", "on"]).learn_background == "on"
 
 
 def test_motion_benchmark_prints_json():
@@ -147,6 +147,7 @@ def test_motion_benchmark_prints_json():
     (["--pulse-mm", "11"], "--pulse-mm"),
     (["--tissue-motion", "sneeze"], "--tissue-motion"),
     (["--tissue-tracking", "maybe"], "--tissue-tracking"),
+    (["--learn-background", "yes"], "--learn-background"),
 ])
 def test_console_refuses_bad_tissue_motion_options(argv, words, capsys):
     from app.__main__ import parse_args

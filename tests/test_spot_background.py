@@ -248,18 +248,45 @@ def test_a_cornered_path_on_rendered_tissue_is_followed_at_its_speed():
     assert learned["cross_track_max_px"] < 0.25, learned
 
 
-def test_the_console_learns_unless_told_not_to():
+def test_the_console_learns_where_the_tissue_stays_still():
+    """auto: on on the still simulated bench, off on moving simulated tissue (where it
+    would slide under the spot: measured, detection p99 0.48 against 0.46 px, max 1.4
+    against 0.77 px, with breathing and no tissue tracking); "on" / "off" as told."""
     from app.runtime import Console, ConsoleOptions
+    from servo.assemble import sim_bench
 
-    on = Console(ConsoleOptions(images=False))
-    off = Console(ConsoleOptions(images=False, learn_background=False))
+    consoles = {
+        "still auto": Console(ConsoleOptions(images=False)),
+        "still off": Console(ConsoleOptions(images=False, learn_background="off")),
+        "moving auto": Console(ConsoleOptions(images=False, tissue_tracking="off"),
+                               bench=sim_bench(tissue_motion="breathing")),
+        "moving on": Console(ConsoleOptions(images=False, tissue_tracking="off",
+                                            learn_background="on"),
+                             bench=sim_bench(tissue_motion="breathing")),
+    }
     try:
-        assert all(d.background is not None for d in on.loop._detectors.values())
-        assert all(d.background is None for d in off.loop._detectors.values())
-        assert on.state()["learn_background"] is True
-        assert off.state()["learn_background"] is False
+        learns = {k: c.state()["learn_background"] for k, c in consoles.items()}
+        assert learns == {"still auto": True, "still off": False, "moving auto": False,
+                          "moving on": True}, learns
         with pytest.raises(ValueError, match="learn_background"):
-            Console(ConsoleOptions(images=False, learn_background="no"))
+            Console(ConsoleOptions(images=False, learn_background="yes"))
     finally:
-        on.stop()
-        off.stop()
+        for c in consoles.values():
+            c.stop()
+
+
+def test_asking_a_rendered_bench_for_its_ground_truth_leaves_its_frames_alone():
+    """Found with this module's experiments: ``ideal_spots()`` between two steps of a
+    rendered bench with a camera rate put the exact spot where the last frame was kept, and
+    the next step's camera read failed (``internal_error``)."""
+    from servo.loop import ServoLoop
+    from servo.sim import SimulatedBench
+
+    bench = SimulatedBench(camera_fps=100.0)
+    loop = ServoLoop(bench, calibration=bench.calibrate())
+    loop.start()
+    for _ in range(12):
+        assert bench.ideal_spots()["left"] is not None
+        tel = loop.step()
+        assert tel.faults == (), tel.faults
+        assert tel.spots["left"] is not None

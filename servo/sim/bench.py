@@ -113,7 +113,11 @@ class SimulatedBench:
         self.covers: dict[str, np.ndarray] = {}
         self.laser_on = True  # the aiming beam
         self.treatment = SimulatedTreatmentLaser()  # gated by the loop's interlock
-        self._last: dict[str, tuple[float, object]] = {}  # camera -> (stamp_s, frame/spot)
+        self._last: dict[str, tuple[float, object]] = {}  # camera -> (stamp_s, frame)
+        # camera -> (stamp_s, exact spot pixel) on a rendered bench: apart from the frames,
+        # so that asking for the ground truth does not replace its cameras' last frames.
+        # (Without rendering the exact spots are what the cameras give: in _last.)
+        self._last_ideal: dict[str, tuple[float, object]] = {}
         self._seq: dict[str, int] = {}
         self.cameras = SimulatedCameras(self)
         self._dt_s = 0.0  # the last advance (predicts when the next exposure is grabbed)
@@ -215,21 +219,22 @@ class SimulatedBench:
         """Ground-truth beam trace and spot views at the mirror's actual angles."""
         return self.rig.spot_views(self.rig.steering.beam_direction(self.driver.angles_rad))
 
-    def _fresh(self, camera: str, make):
+    def _fresh(self, camera: str, make, last: dict | None = None):
         """A new frame (or spot) from ``make()``, or the last one again if the camera is
-        frozen; stamps it."""
-        if camera in self.frozen and camera in self._last:
-            return self._last[camera][1]
+        frozen; stamps it in ``last`` (the frames' by default)."""
+        last = self._last if last is None else last
+        if camera in self.frozen and camera in last:
+            return last[camera][1]
         value = make()
-        self._last[camera] = (self.time_s, value)
+        last[camera] = (self.time_s, value)
         return value
 
     def ideal_spots(self) -> dict[str, np.ndarray | None]:
         """Exact spot pixels per camera (None when not visible): a perfect detector."""
         _, views = self.truth()
         return {c: self._fresh(c, lambda v=v, c=c: (
-            v.uv_px if v.visible and c not in self.occluded and self.laser_on else None))
-            for c, v in views.items()}
+            v.uv_px if v.visible and c not in self.occluded and self.laser_on else None),
+            self._last_ideal if self.renderers else None) for c, v in views.items()}
 
     def _new_frame(self, camera: str, image: np.ndarray) -> Frame:
         self._seq[camera] = self._seq.get(camera, 0) + 1
