@@ -251,7 +251,8 @@ def test_a_cornered_path_on_rendered_tissue_is_followed_at_its_speed():
 def test_the_console_learns_where_the_tissue_stays_still():
     """auto: on on the still simulated bench, off on moving simulated tissue (where it
     would slide under the spot: measured, detection p99 0.48 against 0.46 px, max 1.4
-    against 0.77 px, with breathing and no tissue tracking); "on" / "off" as told."""
+    against 0.77 px, with breathing and pulsation and no tissue tracking); "on" / "off" as
+    told."""
     from app.runtime import Console, ConsoleOptions
     from servo.assemble import sim_bench
 
