@@ -420,19 +420,35 @@ def save_screenshot(pg, path: Path) -> None:
 
 
 def wait_ready(pg, timeout_ms: int = 20_000) -> None:
-    """Info loaded, telemetry flowing, both stream images decoded."""
-    pg.wait_for_function(
-        """() => {
-            const d = window.consoleDebug && window.consoleDebug.state();
-            if (!d || !d.hasInfo || d.wsState !== 'open' || !d.telemetry) return false;
-            const cams = d.mode === 'mono' ? ['left'] : ['left', 'right'];
-            return cams.every(c => {
-                const img = document.querySelector(`[data-camera="${c}"] img`);
-                return img && img.naturalWidth > 0;
-            });
-        }""",
-        timeout=timeout_ms,
-    )
+    """Info loaded, telemetry flowing, both stream images decoded. When not, the error says
+    which of them was missing (seen once in CI: images and the 3D view up, the header still
+    without telemetry after 20 s)."""
+    try:
+        pg.wait_for_function(
+            """() => {
+                const d = window.consoleDebug && window.consoleDebug.state();
+                if (!d || !d.hasInfo || d.wsState !== 'open' || !d.telemetry) return false;
+                const cams = d.mode === 'mono' ? ['left'] : ['left', 'right'];
+                return cams.every(c => {
+                    const img = document.querySelector(`[data-camera="${c}"] img`);
+                    return img && img.naturalWidth > 0;
+                });
+            }""",
+            timeout=timeout_ms,
+        )
+    except Exception as exc:  # noqa: BLE001 - a timeout: say what was missing
+        try:
+            seen = pg.evaluate("""() => {
+                const d = window.consoleDebug && window.consoleDebug.state();
+                const img = c => { const i = document.querySelector(
+                    `[data-camera="${c}"] img`); return i ? i.naturalWidth : null; };
+                return d ? {hasInfo: d.hasInfo, wsState: d.wsState, telemetry: !!d.telemetry,
+                            left: img('left'), right: img('right')} : 'no consoleDebug';
+            }""")
+        except Exception as inner:  # noqa: BLE001
+            seen = f"page not readable ({inner.__class__.__name__})"
+        raise AssertionError(f"page not ready after {timeout_ms} ms: {seen}; load average "
+                             f"{os.getloadavg()}") from exc
 
 
 def page_client(pg) -> str:
