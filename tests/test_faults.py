@@ -202,6 +202,10 @@ def test_saturated_mirror_is_a_fault_and_the_clamp_holds(console):
         i0 = _inject(console, tighten)
         limit = lim["rad"]
         wait_for(lambda: console.loop.faults, 5.0, "fault")
+        # The loop latches the fault during its step and publishes the step's record after
+        # it: under load the record can come a moment later (seen in CI).
+        wait_for(lambda: any(t.faults for t in _records_from(console, i0)), 2.0,
+                 "the record of the step that latched the fault")
         recs = _records_from(console, i0)
     i_fault = next(t.iteration for t in recs if t.faults)
     _assert_safe_from(recs, i_fault, "mirror_limit")
