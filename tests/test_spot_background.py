@@ -19,7 +19,7 @@ from servo.detect import SpotDetector
 from servo.loop import LoopConfig
 from servo.spot_background import BackgroundConfig, SpotBackground
 
-from ._spots import SpotSpec, make_scene, render_local
+from ._spots import SpotSpec, make_scene, render_local, to_gray
 
 STEP_PX = 0.2  # the spot's move per frame (100 px/s at 500 frames/s)
 
@@ -143,7 +143,7 @@ def test_a_spot_the_detector_did_not_report_is_not_learned_as_tissue():
     d = (path[1] - path[0]) / STEP_PX
     other = path[140] + 24.0 * np.array([-d[1], d[0]])
     ou, ov = np.rint(other).astype(int)
-    truth = cv2_grey(scene.clean)[ov - 2:ov + 3, ou - 2:ou + 3]
+    truth = to_gray(scene.clean)[ov - 2:ov + 3, ou - 2:ou + 3]
     before = det.background.window(ou - 2, ov - 2, ou + 3, ov + 3, scene.valid.shape)
     assert before is not None, "the test needs the second spot on learned tissue"
     before = before.copy()
@@ -157,12 +157,6 @@ def test_a_spot_the_detector_did_not_report_is_not_learned_as_tissue():
     assert after is not None
     assert np.abs(after - before).max() < 1.0, np.abs(after - before).max()
     assert np.abs(after - truth).max() < 2.0
-
-
-def cv2_grey(bgr: np.ndarray) -> np.ndarray:
-    import cv2
-
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
 
 
 def test_the_learned_mean_is_the_mean_of_the_frames_that_saw_the_tissue():
