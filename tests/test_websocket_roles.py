@@ -127,3 +127,27 @@ def test_heartbeat_gaps_are_measured_at_the_server(server, console):
     r = httpx.get(f"http://{server}/api/presence", params={"since": "soon"}, headers=AUTH,
                   timeout=10)
     assert r.status_code == 422 and r.json()["detail"]
+
+
+def test_a_record_that_cannot_be_sent_does_not_end_the_telemetry(server, console, monkeypatch,
+                                                                  caplog):
+    """A telemetry message that fails to build (here the live status raising, as a race with
+    the loop thread would) is logged and skipped; the socket keeps getting the next records.
+    Before, the sender ended silently and the page sat on an open socket without telemetry."""
+    real = console.live_status
+    calls = {"n": 0}
+
+    def flaky():
+        calls["n"] += 1
+        if calls["n"] <= 3:
+            raise RuntimeError("dictionary changed size during iteration")
+        return real()
+
+    monkeypatch.setattr(console, "live_status", flaky)
+    with caplog.at_level("ERROR", logger="app.api.websocket"), connect(
+            f"ws://{server}/ws?token={TOKEN}&client=page-flaky", open_timeout=5) as ws:
+        got = [json.loads(ws.recv(timeout=2)) for _ in range(3)]
+    assert all(m["type"] == "telemetry" for m in got)
+    assert calls["n"] >= 6
+    assert any("telemetry message for page-flaky failed" in r.getMessage()
+               for r in caplog.records), caplog.text

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import time
 from typing import Literal, get_args
 
 from fastapi import APIRouter, WebSocket
@@ -48,25 +49,42 @@ def _telemetry_message(ctx: ApiContext, client: str) -> dict | None:
     return msg
 
 
-async def _push_telemetry(ws: WebSocket, ctx: ApiContext, client: str) -> None:
+async def _push_telemetry(ws: WebSocket, ctx: ApiContext, client: str, sent: list[int]
+                          ) -> None:
+    """Send each new loop record, at most :data:`TELEMETRY_HZ`. Only the socket going away
+    ends this: a record that cannot be made into a message is logged and skipped (the page
+    would otherwise sit silent on an open socket)."""
     period = 1.0 / TELEMETRY_HZ
     last_t = None
+    failures = 0
     while True:
         tel = ctx.console.last_telemetry()
         if tel is not None and tel.t_s != last_t:
             last_t = tel.t_s
-            msg = _telemetry_message(ctx, client)
-            await ws.send_text(json.dumps(msg, allow_nan=False, default=json_default))
+            try:
+                text = json.dumps(_telemetry_message(ctx, client), allow_nan=False,
+                                  default=json_default)
+            except Exception:
+                failures += 1
+                if failures in (1, 10) or failures % 1000 == 0:  # say it, do not flood
+                    log.exception("telemetry message for %s failed (%d so far)", client,
+                                  failures)
+            else:
+                await ws.send_text(text)
+                sent[0] += 1
         await asyncio.sleep(period)
 
 
-async def _pusher(ws: WebSocket, ctx: ApiContext, client: str) -> None:
+async def _pusher(ws: WebSocket, ctx: ApiContext, client: str, sent: list[int]) -> None:
     try:
-        await _push_telemetry(ws, ctx, client)
-    except (WebSocketDisconnect, WebSocketDisconnected, RuntimeError, asyncio.CancelledError):
+        await _push_telemetry(ws, ctx, client, sent)
+    except (WebSocketDisconnect, WebSocketDisconnected, OSError, asyncio.CancelledError):
         pass  # client gone: the receive side ends the session
+    except RuntimeError as exc:  # starlette: a send after the close
+        if ws.client_state == WebSocketState.CONNECTED:
+            log.warning("telemetry to %s stopped on an open socket: %s", client, exc)
     except Exception:
-        log.exception("telemetry push failed")
+        log.exception("telemetry push to %s failed", client)
 
 
 def _release_presence(ctx: ApiContext) -> None:
@@ -96,7 +114,10 @@ async def ws_endpoint(ws: WebSocket) -> None:
         await ws.close(code=1008, reason=f"unknown role (one of {', '.join(ROLES)})")
         return
     await ws.accept()
-    pusher = asyncio.create_task(_pusher(ws, ctx, client)) if role == "main" else None
+    sent = [0]  # telemetry messages sent on this socket
+    opened_s = time.monotonic()
+    pusher = (asyncio.create_task(_pusher(ws, ctx, client, sent)) if role == "main"
+              else None)
     try:
         while True:
             message = await ws.receive()
@@ -112,7 +133,13 @@ async def ws_endpoint(ws: WebSocket) -> None:
         pass  # the client went away, possibly while its reply was being sent
     finally:
         if pusher is not None:
+            ended = pusher.done()
             pusher.cancel()
+            open_s = time.monotonic() - opened_s
+            if sent[0] == 0 and open_s > 3.0:  # the page replaces such a socket after 4 s
+                log.warning("main socket of %s closed after %.1f s without a telemetry "
+                            "message (its sender had %s)", client, open_s,
+                            "ended" if ended else "not ended")
         # The operator's page (or its heartbeat worker) is gone: do not wait for the
         # heartbeat timeout.
         if ctx.executor.lease.release(client):

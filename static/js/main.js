@@ -134,7 +134,8 @@ window.consoleDebug = {
   state() {
     const hb = S.hb;
     return {
-      mode: S.mode, tool: S.tool, wsState: S.wsState, hasInfo: !!S.info,
+      mode: S.mode, tool: S.tool, wsState: S.wsState, wsRenewals: S.wsRenewals,
+      hasInfo: !!S.info,
       preview: S.preview ? { camera: S.preview.camera, result: S.preview.result,
                              pattern: S.preview.pattern || null } : null,
       active: S.active, clickPath: S.clickPath, targetList: S.targetList,

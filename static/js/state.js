@@ -60,6 +60,8 @@ export const S = {
   ws: null,
   wsState: "connecting",
   wsRetryMs: 500,
+  wsOpenedAt: 0,      // performance.now() of the socket's open event
+  wsRenewals: 0,      // sockets closed by the page for carrying no telemetry (SILENT_WS_MS)
   tool: "target",
   correct: false,
   autostart: false,

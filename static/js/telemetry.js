@@ -7,7 +7,31 @@ import { get, send } from "./api.js";
 import { fireWanted, releaseFire, renderFireButton } from "./presence.js";
 import { renderSafety, setMode, settled, syncControls, updateButtons } from "./controls.js";
 
+// An open socket that carries no telemetry for this long is replaced by a new one: whatever
+// silenced it (a stalled connection, a proxy, a server-side sender that ended), the page must
+// not sit on a picture that no longer moves. The server says in its log why it went silent.
+const SILENT_WS_MS = 4000;
+let watchdog = null;
+
+function checkSilentWs() {
+  const ws = S.ws;
+  if (!ws || ws.readyState !== WebSocket.OPEN) return;
+  const last = Math.max(S.wsOpenedAt, S.tel ? S.telWall : 0);
+  if (performance.now() - last < SILENT_WS_MS) return;
+  S.wsRenewals += 1;
+  console.warn(`no telemetry for ${SILENT_WS_MS} ms on an open socket: reconnecting`); // eslint-disable-line no-console
+  // Let go of it now (its close handshake may wait on the same stall), then open a new one.
+  S.ws = null;
+  ws.onmessage = null;
+  ws.onclose = null;
+  ws.close(4000, "no telemetry");
+  setConn("closed");
+  releaseFire(); // as on any close: no telemetry, no trustworthy picture
+  connectWs();
+}
+
 export function connectWs() {
+  if (watchdog === null) watchdog = setInterval(checkSilentWs, 500);
   if (S.ws && (S.ws.readyState === WebSocket.OPEN || S.ws.readyState === WebSocket.CONNECTING)) return;
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   const ws = new WebSocket(`${proto}//${location.host}/ws?token=${encodeURIComponent(S.token)}` +
@@ -15,6 +39,7 @@ export function connectWs() {
   S.ws = ws;
   setConn("connecting");
   ws.onopen = () => {
+    S.wsOpenedAt = performance.now();
     S.wsRetryMs = 500;
     setConn("open");
     renderFireButton();

@@ -443,6 +443,7 @@ def wait_ready(pg, timeout_ms: int = 20_000) -> None:
                 const img = c => { const i = document.querySelector(
                     `[data-camera="${c}"] img`); return i ? i.naturalWidth : null; };
                 return d ? {hasInfo: d.hasInfo, wsState: d.wsState, telemetry: !!d.telemetry,
+                            wsRenewals: d.wsRenewals,
                             left: img('left'), right: img('right')} : 'no consoleDebug';
             }""")
         except Exception as inner:  # noqa: BLE001

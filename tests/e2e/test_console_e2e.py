@@ -514,6 +514,47 @@ def test_missing_and_wrong_token(page, server: ConsoleServer):
     wait_ready(page)
 
 
+@pytest.mark.no_autoload
+def test_a_silent_telemetry_socket_is_replaced(page, server: ConsoleServer):
+    """The main socket stays open but carries nothing (dropped here by routing it through
+    Playwright): the page shows "no telemetry", lets go of it after 4 s and opens a new one,
+    on which telemetry flows again. Heartbeats (the worker's own socket) are not touched."""
+    routes = []
+
+    def route(ws):
+        upstream = ws.connect_to_server()
+        n = len(routes)
+        routes.append(ws)
+        # The first connection goes silent after its first messages; the next ones forward.
+        state = {"passed": 0}
+
+        def to_page(message):
+            state["passed"] += 1
+            if n > 0 or state["passed"] <= 5:
+                ws.send(message)
+
+        upstream.on_message(to_page)
+        ws.on_message(upstream.send)
+
+    page.route_web_socket(lambda url: "/ws?" in url and "role=presence" not in url, route)
+    page.goto(server.page_url)
+    wait_ready(page)
+    t0 = time.monotonic()
+    page.wait_for_function("document.getElementById('conn').dataset.state === 'stale'",
+                           timeout=10_000)
+    page.wait_for_function("window.consoleDebug.state().wsRenewals >= 1", timeout=10_000)
+    renewed_after_s = time.monotonic() - t0
+    t_before = page.evaluate("window.consoleDebug.state().telemetry.t")
+    page.wait_for_function(
+        f"window.consoleDebug.state().telemetry.t > {t_before} + 0.5 && "
+        "window.consoleDebug.state().wsState === 'open'", timeout=10_000)
+    st = page.evaluate("window.consoleDebug.state()")
+    assert st["wsRenewals"] == 1, st["wsRenewals"]
+    assert len(routes) == 2
+    assert renewed_after_s < 6.0, renewed_after_s
+    assert page.locator("#conn").inner_text() == "live"
+
+
 def _overlay_alpha(page, camera: str, points) -> list[int]:
     return page.evaluate(
         """([cam, pts]) => {
