@@ -34,6 +34,8 @@ from tests._net import free_port
 
 __all__ = ["main", "run"]
 
+FPS_WINDOW_S = 1.0  # the panes' rate is measured over this after each click's wait
+
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -88,7 +90,9 @@ def _phase(pg, client: httpx.Client, seconds: float, busy: int) -> dict:
                     ok = True
                 time.sleep(0.25)
             reached += ok
-            fps_samples.append(pg.evaluate("window.consoleDebug.state().paneFps"))
+            # The page's meter runs only while asked (it costs the page a decode per frame).
+            fps_samples.append(pg.evaluate("(s) => window.consoleDebug.measurePaneFps(s)",
+                                           FPS_WINDOW_S))
         d1 = pg.evaluate("window.consoleDebug.state()")
         wall = time.monotonic() - t0
         gaps = client.get("/api/presence", params={"since": t0}).json()

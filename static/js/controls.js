@@ -1,7 +1,7 @@
 /* Status line, emission indicator, fault / watching banners and the control panel: what
  * telemetry shows, and the wiring of buttons, inputs and keys to the commands. */
 import { CAMERAS, LASER_TEXT, S, watching } from "./state.js";
-import { $, panes } from "./dom.js";
+import { $, panes, setData, setText, setTitle } from "./dom.js";
 import { showError } from "./api.js";
 import { renderZoneList, startZone, cancelZone, closeZone } from "./zones.js";
 import { onVisibilityChange, releaseFire, renderFireButton, renderPresenceHealth,
@@ -14,6 +14,9 @@ function fmt(x, digits) {
   return typeof x === "number" && isFinite(x) ? x.toFixed(digits) : "–";
 }
 
+const FIGURES_MIN_MS = 250;
+let figuresAt = -Infinity;
+
 export function renderStatus() {
   const t = S.tel;
   if (S.wsState === "open" && t && performance.now() - S.telWall > 1500) setConn("stale");
@@ -25,13 +28,19 @@ export function renderStatus() {
     servo.dataset.state = t.servo;
     servo.textContent = t.servo.replace("_", " ");
   }
-  $("st-mode").textContent = t.mode;
-  $("st-error").textContent = fmt(t.error_px, 2);
-  $("st-loop").textContent = fmt(t.loop_hz, 0);
-  $("st-fps").textContent = fmt(t.fps, 1);
-  $("st-goals").textContent = String(t.pending_goals ?? 0);
-  renderCameraHealth(t.cameras || {});
-  renderCalibrationHealth(t.calibration_health);
+  setText($("st-mode"), t.mode);
+  setText($("st-goals"), String(t.pending_goals ?? 0));
+  // The figures that change with every record (~40 Hz) are read by a person: 4 times a
+  // second is enough, and each change costs the page a layout.
+  const now = performance.now();
+  if (now - figuresAt >= FIGURES_MIN_MS) {
+    figuresAt = now;
+    setText($("st-error"), fmt(t.error_px, 2));
+    setText($("st-loop"), fmt(t.loop_hz, 0));
+    setText($("st-fps"), fmt(t.fps, 1));
+    renderCameraHealth(t.cameras || {});
+    renderCalibrationHealth(t.calibration_health);
+  }
   const warnEl = $("warnings");
   const warnings = t.warnings || [];
   const key = warnings.join("\n");
@@ -53,9 +62,9 @@ function renderCalibrationHealth(h) {
   if (!el || !h) return;
   const r = h.residual_px === null ? "–" : fmt(h.residual_px, 2);
   const text = h.ok ? `calib ${r} px` : `CALIBRATION DRIFTED ${r} px`;
-  if (el.textContent !== text) el.textContent = text;
-  el.dataset.state = h.ok ? "ok" : "drifted";
-  el.title = h.ok ? h.message : h.hint;
+  setText(el, text);
+  setData(el, "state", h.ok ? "ok" : "drifted");
+  setTitle(el, (h.ok ? h.message : h.hint) || "");
 }
 
 /** Per camera: dropped and late frames, pair skew, frame age (from the bench's pairing). */
@@ -65,8 +74,8 @@ function renderCameraHealth(cameras) {
     if (!el) continue;
     const text = `dropped ${h.dropped} · late ${h.late} · skew ${fmt(h.skew_ms, 1)} ms · ` +
       `age ${h.age_ms === null ? "–" : fmt(h.age_ms, 0)} ms`;
-    if (el.textContent !== text) el.textContent = text;
-    el.dataset.state = h.dropped > 0 || h.late > 0 ? "warn" : "ok";
+    setText(el, text);
+    setData(el, "state", h.dropped > 0 || h.late > 0 ? "warn" : "ok");
   }
 }
 

@@ -2,7 +2,7 @@
  * refreshed at most once a second while the deposited energy changes), the readout from
  * the telemetry's `dose`, and the settings (PATCH /api/dose, DELETE /api/dose). */
 import { CAMERAS, S, camerasOfMode } from "./state.js";
-import { $, panes } from "./dom.js";
+import { $, panes, setData, setText, setTitle } from "./dom.js";
 import { send, showError } from "./api.js";
 
 const REFRESH_MS = 1000;
@@ -20,18 +20,18 @@ export function renderDose(now) {
   const box = $("dose-readout");
   if (!d) return;
   if (!d.available) {
-    box.textContent = d.problem || "no dose counted";
-    box.dataset.state = "off";
-    for (const cam of CAMERAS) panes[cam].dose.hidden = true;
+    setText(box, d.problem || "no dose counted");
+    setData(box, "state", "off");
+    for (const cam of CAMERAS) if (!panes[cam].dose.hidden) panes[cam].dose.hidden = true;
     return;
   }
-  box.dataset.state = d.limit_reached || d.unplaced ? "limit" : "ok";
-  box.textContent = `${fmt(d.energy_j)} J in ${fmt(d.emitting_s, 1)} s · peak ` +
+  setData(box, "state", d.limit_reached || d.unplaced ? "limit" : "ok");
+  setText(box, `${fmt(d.energy_j)} J in ${fmt(d.emitting_s, 1)} s · peak ` +
     `${fmt(d.peak_j_cm2, 0)} J/cm² · here ${fmt(d.at_spot_j_cm2, 0)} J/cm²` +
     (d.max_fluence_j_cm2 ? ` · limit ${fmt(d.max_fluence_j_cm2, 0)}` : "") +
     (d.limit_reached ? " — LIMIT REACHED here" : "") +
-    (d.unplaced ? " — spot not placed on the map: no emission under the limit" : "");
-  box.title = d.problem || "";
+    (d.unplaced ? " — spot not placed on the map: no emission under the limit" : ""));
+  setTitle(box, d.problem || "");
   if (!formFilled) {
     formFilled = true;
     $("in-power").value = d.power_w;

@@ -82,8 +82,10 @@ async function boot() {
 // input event (cursor, drawing, keys); the plots at most every PLOT_MIN_MS. On a page
 // without a GPU every redrawn canvas is rasterised and composited on the CPU.
 const PLOT_MIN_MS = 40;
+const OVERLAY_MIN_MS = 50;
 let inputDirty = true;
 let drawnTel = null;
+let drawnAt = 0;
 let plottedTel = null;
 let plottedAt = 0;
 for (const type of ["pointermove", "pointerdown", "pointerup", "keydown", "keyup", "click",
@@ -97,9 +99,10 @@ function frame(now) {
     renderStatus();
     renderFireButton();
     renderDose(now);
-    if (inputDirty || S.tel !== drawnTel) {
+    if (inputDirty || (S.tel !== drawnTel && now - drawnAt >= OVERLAY_MIN_MS)) {
       inputDirty = false;
       drawnTel = S.tel;
+      drawnAt = now;
       for (const cam of camerasOfMode()) drawPane(cam);
     }
     if (S.tel !== plottedTel && now - plottedAt >= PLOT_MIN_MS) {

@@ -126,9 +126,16 @@ export function renderPresenceHealth() {
   if (!pageVisible()) text = "link paused (page hidden)";
   else if (h.state === "lost") text = S.hb.worker === "terminated" ? "link stopped" : "link lost";
   else text = h.gapMs === null ? "link …" : `link ${Math.round(h.gapMs)} ms`;
-  if (el.dataset.state !== h.state) el.dataset.state = h.state;
-  if (el.textContent !== text) el.textContent = text;
+  const now = performance.now();
+  // A change of state shows at once; the gap's figure (new with every heartbeat) at most
+  // 4 times a second, as each new text costs the page a layout.
+  if (el.dataset.state !== h.state || (text !== el.textContent && now - healthAt >= 250)) {
+    el.dataset.state = h.state;
+    el.textContent = text;
+    healthAt = now;
+  }
 }
+let healthAt = -Infinity;
 
 /** Whether this page may fire now: laser READY or EMITTING, no one else in control, both
  * links up, the page visible. */

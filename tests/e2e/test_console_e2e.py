@@ -555,6 +555,35 @@ def test_a_silent_telemetry_socket_is_replaced(page, server: ConsoleServer):
     assert page.locator("#conn").inner_text() == "live"
 
 
+def test_the_page_does_not_lay_itself_out_at_every_frame(page, server: ConsoleServer):
+    """Telemetry arrives ~40 times a second, but the status figures are shown 4 times a
+    second and no text is written unless it changed: on a page without a GPU each layout
+    (and the repaint after it) is CPU the heartbeats need. Measured with Chromium's own
+    counters (CDP ``Performance.getMetrics``) against the animation frames the page drew in
+    the same window (a layout at every frame before: 75 in 74 frames, 4 s)."""
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Performance.enable")
+
+    def layouts() -> float:
+        m = {x["name"]: x["value"] for x in cdp.send("Performance.getMetrics")["metrics"]}
+        return m["LayoutCount"]
+
+    page.evaluate("""() => { window.__frames = 0;
+        const f = () => { window.__frames++; requestAnimationFrame(f); };
+        requestAnimationFrame(f); }""")
+    page.wait_for_timeout(500)
+    n0, f0 = layouts(), page.evaluate("window.__frames")
+    page.wait_for_timeout(4000)
+    n1, f1 = layouts(), page.evaluate("window.__frames")
+    frames = f1 - f0
+    n = n1 - n0
+    print(f"{n:.0f} layouts in {frames} animation frames over 4 s")
+    # Two read-outs at 4 Hz (the status figures, the link's gap) and a few other changes:
+    # bounded in time, whatever the frame rate (a layout per frame fails this down to 12
+    # frames per second).
+    assert n / 4.0 < 12.0, f"{n:.0f} layouts in 4 s ({frames} animation frames)"
+
+
 def _overlay_alpha(page, camera: str, points) -> list[int]:
     return page.evaluate(
         """([cam, pts]) => {
