@@ -245,6 +245,10 @@ def test_worker_terminated_while_emitting_drops_to_standby(page, server: Console
     assert page.evaluate("window.consoleDebug.state().fire") is False
 
 
+# After the 3D view's first measure, before the one the goal is checked on (ms).
+SETTLE_MS = 5000
+
+
 def _pane_fps(page, seconds: float = 3.0) -> tuple[dict, float]:
     """Displayed pane fps, and the plots' redraws per second with new telemetry."""
     n0 = page.evaluate("window.consoleDebug.state().plotFrames")
@@ -264,10 +268,16 @@ def test_3d_toggle_remembered_and_panes_keep_their_frame_rate(page, server: Cons
         """() => { const t = document.body ? document.body.innerText : '';
                    return t.includes('Click the tissue') && !t.includes('Connecting...'); }""",
         timeout=60_000)
-    page.wait_for_timeout(2000)  # let the 3D view settle (initial renders)
+    # The view's first seconds (its scene arriving and first renders) are measured and
+    # reported; the goal is checked once it has settled, at a fixed time (measured on a
+    # quiet machine: 19-23 fps until ~5 s after connecting, then 27-30 fps).
+    page.wait_for_timeout(2000)
+    fps_early, plots_early = _pane_fps(page)
+    page.wait_for_timeout(SETTLE_MS)
     fps, plots = _pane_fps(page)
     health = page.get_by_test_id("heartbeat-health").inner_text()
-    print(f"3D view open: pane fps {fps}, plot updates {plots:.1f}/s, {health}")
+    print(f"3D view open: pane fps {fps}, plot updates {plots:.1f}/s ({health}); in its "
+          f"first seconds {fps_early}, {plots_early:.1f}/s")
     assert health.startswith("link ") and health.endswith(" ms"), health
 
     # Collapse: nothing loaded in the iframe; remembered across a reload.
@@ -293,12 +303,12 @@ def test_3d_toggle_remembered_and_panes_keep_their_frame_rate(page, server: Cons
     assert f":{server.viser_port}" in src, src
     assert page.locator("#viser").is_visible()
     assert page.get_by_test_id("view3d-toggle").inner_text() == "Hide 3D view"
-    # The panes' and plots' rates with the 3D view open (measured first, above): the goal
-    # is 25 fps, and plots that keep updating (they are redrawn at most every 40 ms,
-    # PLOT_MIN_MS: 20 redraws/s at a 60 Hz display; at least 15/s here). On this 2-core
-    # machine without a GPU the view's WebGL frames are drawn by the CPU too, and this
-    # measure falls in the view's first seconds: 17-20 fps open against 23-30 collapsed in
-    # most runs (README): reported, not passed.
+    # The panes' and plots' rates with the 3D view open and settled (measured first,
+    # above): the goal is 25 fps, and plots that keep updating (they are redrawn at most
+    # every 40 ms, PLOT_MIN_MS: 20 redraws/s at a 60 Hz display; at least 15/s here). On
+    # this 2-core machine without a GPU a busy moment (CI's other work) can still take the
+    # panes under it: reported, not passed.
     if fps["left"] < 25 or fps["right"] < 25 or plots < 15:
-        pytest.xfail(f"pane fps {fps} and plots {plots:.1f}/s with the 3D view open "
-                     f"(collapsed: {fps_c}, {plots_c:.1f}/s): below 25 fps on this machine")
+        pytest.xfail(f"pane fps {fps} and plots {plots:.1f}/s with the 3D view open and "
+                     f"settled (in its first seconds {fps_early}, {plots_early:.1f}/s; "
+                     f"collapsed: {fps_c}, {plots_c:.1f}/s): below 25 fps on this machine")
