@@ -21,6 +21,7 @@ may skip pairs taken while slewing.
 from __future__ import annotations
 
 import math
+import statistics
 from collections import deque
 from collections.abc import Mapping
 
@@ -117,7 +118,9 @@ class CalibrationHealth:
     @property
     def residuals_px(self) -> dict[str, float | None]:
         """Median residual (px) per camera over the window (None before any pair)."""
-        return {c: (float(np.median(d)) if d else None) for c, d in self._res.items()}
+        # statistics.median: the same value as numpy's, ~10 x faster on these few values
+        # (read by the loop at every pair and by each telemetry message).
+        return {c: (float(statistics.median(d)) if d else None) for c, d in self._res.items()}
 
     @property
     def residual_px(self) -> float | None:
