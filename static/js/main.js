@@ -82,10 +82,8 @@ async function boot() {
 // input event (cursor, drawing, keys); the plots at most every PLOT_MIN_MS. On a page
 // without a GPU every redrawn canvas is rasterised and composited on the CPU.
 const PLOT_MIN_MS = 40;
-const OVERLAY_MIN_MS = 50;
 let inputDirty = true;
 let drawnTel = null;
-let drawnAt = 0;
 let plottedTel = null;
 let plottedAt = 0;
 for (const type of ["pointermove", "pointerdown", "pointerup", "keydown", "keyup", "click",
@@ -99,10 +97,11 @@ function frame(now) {
     renderStatus();
     renderFireButton();
     renderDose(now);
-    if (inputDirty || (S.tel !== drawnTel && now - drawnAt >= OVERLAY_MIN_MS)) {
+    // Every new record, not at a capped rate: the markers must be where the telemetry
+    // says now (a target anchored to moving tissue moves ~1.5 px in 50 ms).
+    if (inputDirty || S.tel !== drawnTel) {
       inputDirty = false;
       drawnTel = S.tel;
-      drawnAt = now;
       for (const cam of camerasOfMode()) drawPane(cam);
     }
     if (S.tel !== plottedTel && now - plottedAt >= PLOT_MIN_MS) {
