@@ -1,6 +1,6 @@
 /* Status line, emission indicator, fault / watching banners and the control panel: what
  * telemetry shows, and the wiring of buttons, inputs and keys to the commands. */
-import { CAMERAS, LASER_TEXT, S, watching } from "./state.js";
+import { CAMERAS, LASER_TEXT, READOUT_MIN_MS, S, watching } from "./state.js";
 import { $, panes, setData, setText, setTitle } from "./dom.js";
 import { showError } from "./api.js";
 import { renderZoneList, startZone, cancelZone, closeZone } from "./zones.js";
@@ -14,7 +14,6 @@ function fmt(x, digits) {
   return typeof x === "number" && isFinite(x) ? x.toFixed(digits) : "–";
 }
 
-const FIGURES_MIN_MS = 250;
 let figuresAt = -Infinity;
 
 export function renderStatus() {
@@ -30,10 +29,9 @@ export function renderStatus() {
   }
   setText($("st-mode"), t.mode);
   setText($("st-goals"), String(t.pending_goals ?? 0));
-  // The figures that change with every record (~40 Hz) are read by a person: 4 times a
-  // second is enough, and each change costs the page a layout.
+  // The figures that change with every record (~40 Hz): see READOUT_MIN_MS.
   const now = performance.now();
-  if (now - figuresAt >= FIGURES_MIN_MS) {
+  if (now - figuresAt >= READOUT_MIN_MS) {
     figuresAt = now;
     setText($("st-error"), fmt(t.error_px, 2));
     setText($("st-loop"), fmt(t.loop_hz, 0));

@@ -6,7 +6,7 @@
  * laser emitting); it shows the worker's statistics (link health next to the emission
  * indicator) and releases the press when the worker ends it.
  */
-import { S, watching } from "./state.js";
+import { READOUT_MIN_MS, S, watching } from "./state.js";
 import { $ } from "./dom.js";
 
 const ALIVE_MS = 100;
@@ -118,6 +118,8 @@ export function presenceHealth() {
   return { state: "ok", gapMs: hb.lastGapMs };
 }
 
+let healthAt = -Infinity;
+
 export function renderPresenceHealth() {
   const el = $("heartbeat-health");
   if (!el) return;
@@ -128,14 +130,14 @@ export function renderPresenceHealth() {
   else text = h.gapMs === null ? "link …" : `link ${Math.round(h.gapMs)} ms`;
   const now = performance.now();
   // A change of state shows at once; the gap's figure (new with every heartbeat) at most
-  // 4 times a second, as each new text costs the page a layout.
-  if (el.dataset.state !== h.state || (text !== el.textContent && now - healthAt >= 250)) {
+  // every READOUT_MIN_MS.
+  if (el.dataset.state !== h.state || (text !== el.textContent &&
+                                       now - healthAt >= READOUT_MIN_MS)) {
     el.dataset.state = h.state;
     el.textContent = text;
     healthAt = now;
   }
 }
-let healthAt = -Infinity;
 
 /** Whether this page may fire now: laser READY or EMITTING, no one else in control, both
  * links up, the page visible. */

@@ -10,6 +10,9 @@ export const PLOT_WINDOW_S = 5.0;
 export const HISTORY_S = 6.0;
 export const MAX_SENT_POINTS = 1500;
 export const ZONE_MIN_VERTEX_PX = 3; // image px: a click this close to the last vertex is ignored
+// Read-outs that change with every telemetry record or heartbeat (figures, the link's gap)
+// are rewritten at most this often: a person reads them, and each new text costs a layout.
+export const READOUT_MIN_MS = 250;
 export const LASER_TEXT = { standby: "STANDBY", ready: "READY", emitting: "EMITTING" };
 
 export const COLORS = {

@@ -21,13 +21,19 @@ function checkSilentWs() {
   S.wsRenewals += 1;
   console.warn(`no telemetry for ${SILENT_WS_MS} ms on an open socket: reconnecting`); // eslint-disable-line no-console
   // Let go of it now (its close handshake may wait on the same stall), then open a new one.
-  S.ws = null;
   ws.onmessage = null;
   ws.onclose = null;
   ws.close(4000, "no telemetry");
-  setConn("closed");
-  releaseFire(); // as on any close: no telemetry, no trustworthy picture
+  socketLost();
   connectWs();
+}
+
+/** The telemetry socket is gone (closed, or given up on): no telemetry, no trustworthy
+ * picture, so a fire press is let go. */
+function socketLost() {
+  S.ws = null;
+  setConn("closed");
+  releaseFire();
 }
 
 export function connectWs() {
@@ -52,9 +58,7 @@ export function connectWs() {
   };
   ws.onclose = (ev) => {
     if (S.ws !== ws) return;
-    S.ws = null;
-    setConn("closed");
-    releaseFire(); // no telemetry, no trustworthy picture: let go
+    socketLost();
     if (ev.code === 1008) {
       // Token or origin refused: ask the REST API which one, it shows the banner.
       send("state").catch(() => {});

@@ -559,8 +559,9 @@ def test_the_page_does_not_lay_itself_out_at_every_frame(page, server: ConsoleSe
     """Telemetry arrives ~40 times a second, but the status figures are shown 4 times a
     second and no text is written unless it changed: on a page without a GPU each layout
     (and the repaint after it) is CPU the heartbeats need. Measured with Chromium's own
-    counters (CDP ``Performance.getMetrics``) against the animation frames the page drew in
-    the same window (a layout at every frame before: 75 in 74 frames, 4 s)."""
+    counter (CDP ``Performance.getMetrics``) over 4 s, a bound in time; the animation frames
+    drawn in the same window are printed beside it (a layout at every frame before: 75 in
+    74 frames)."""
     cdp = page.context.new_cdp_session(page)
     cdp.send("Performance.enable")
 
