@@ -19,20 +19,28 @@ Candidates (full frame)
 Measurement (full resolution, in a small window around a candidate)
     * Local background: a plane through the medians of the four 2-px window borders (robust to
       a vessel or highlight crossing the border; a strip covered by one is left out), then
-      subtracted.  A window reaching a black region is rejected.
+      subtracted.  Where an instrument (lit, but far darker than tissue) covers part of
+      the border, the plane goes through the rest.  A window whose border reaches a black
+      region (outside the aperture) is rejected.
     * Weights ``clip(S - lo, 0, hi - lo)`` of the background-subtracted signal ``S``, with
       ``lo``/``hi`` fixed fractions of the peak: a saturated core becomes a flat plateau, so the
       level sets of a symmetric spot stay symmetric and the centroid is unbiased whatever the
       spot size, the saturation or the texture under the core.  Only the 4-connected blob
       above ``lo`` around the peak counts, so noise and other structures in the window do not;
-      a lopsided blob (a highlight or a ridge touching the spot) is first reduced to its part
-      that is point-symmetric about the spot's centre.
+      a lopsided blob (a highlight or a ridge touching the spot, an instrument edge cutting
+      it) is first reduced to its part that is point-symmetric about the spot's centre.  A
+      ring (a defocused beam) whose hole encloses the expected centre is measured as the
+      disk it bounds, the hole at full weight.
     * Weighted centroid and second moments (orientation, elongation); the equivalent Gaussian
       sigma and amplitude come from the weights of the lower and upper half of the ``lo..hi``
       band, which does not need the (unknown, when saturated) true amplitude.
     * Gates: contrast, SNR, isolated blob, size, elongation, compactness and point symmetry
-      (specular streaks, a spot merged with a highlight) and, for colour images, the excess of
-      the signal channel over the two others (white highlights).
+      (specular streaks, a spot merged with a highlight), a saturated plateau with a
+      protrusion (a saturated highlight merged with a saturated spot) and, for colour
+      images, the excess of the signal channel over the two others (white highlights;
+      pixels clipped in every channel are left out of a spot that does not clip them all).
+    * A blob too spread for a spot (a speckled one, broken up by dark grains) is measured
+      once more in the window smoothed over a grain.
     * The measurement is repeated once in a window centred on the estimate and sized from the
       spot (reaching where it fades into the noise) when the first window was not.
 Inputs
@@ -157,6 +165,14 @@ class DetectorConfig:
     compact_fill: float = 0.55
     # The thick part of a region: pixels at least this fraction as deep as its deepest one.
     thick_frac: float = 0.6
+    # A saturated plateau of at least plateau_min_px pixels whose equivalent radius is below
+    # plateau_roundness times its farthest pixel's distance has a highlight merged with it.
+    plateau_min_px: int = 12
+    plateau_roundness: float = 0.6
+    # A plateau filling at least this fraction of its bounding box is an ellipse: not checked
+    # further (an ellipse fills pi / 4 = 0.785 of it at any orientation for a circle, less when
+    # elongated and tilted).
+    plateau_fill: float = 0.72
     # ---- colour
     # Early colour gate on the peak pixel alone, as a fraction of min_channel_excess (lenient:
     # a saturated spot core with crosstalk is less pure than the spot as a whole).
@@ -172,8 +188,14 @@ class DetectorConfig:
     early_clip_level: float = 230.0
     # Pixels this dark are outside the aperture (lit tissue is far brighter, even in a
     # vessel); a window border with more than this fraction of them is rejected.
-    black_level: float = 15.0
+    black_level: float = 8.0
     max_black_frac: float = 0.05
+    # Border pixels below this fraction of the brightest strip's median, but not black, are
+    # on an instrument (a vessel darkens tissue to >= ~0.7 of it, an instrument to ~0.1-0.3):
+    # beyond max_black_frac of them, the plane goes through the rest of the border, if at
+    # least min_lit_frac of it.
+    instrument_frac: float = 0.5
+    min_lit_frac: float = 0.5
     # ---- candidates (full frame and ROI)
     # Top-hat candidates start at this fraction of min_contrast, below the top-hat of a small
     # spot even after decimation; a candidate structure is zeroed down to region_frac of
@@ -194,6 +216,12 @@ class DetectorConfig:
     decimation: int = 2
     # Candidates measured in a tracking window.
     roi_candidates: int = 3
+    # ---- speckle: a blob too spread for a spot is measured again with the window smoothed
+    # by a Gaussian of this sigma (px, about a speckle grain); 0 disables it.
+    speckle_smooth_px: float = 1.5
+    # ---- rings (a defocused beam): a blob whose enclosed hole holds the expected centre is
+    # measured as the disk it bounds, if the hole is at least this fraction of that disk.
+    ring_hole_frac: float = 0.05
 
     def __post_init__(self) -> None:
         _check_real("min_contrast", self.min_contrast, low=1.0, high=255.0)
@@ -739,7 +767,15 @@ class SpotDetector:
         cv2.floodFill(near, fringe, start, 0, peak - low, 255, _FILL_FLAGS)
         if extent * scale > self.config.max_extent_halves * self._half_max_px:
             return None
-        if _compact(self.config, region, core_area):
+        filled = None
+        if not _compact(self.config, region, core_area):
+            filled, holes = _filled(region)
+            if holes < self.config.ring_hole_frac * (holes + core_area) or not _compact(
+                    self.config, filled, holes + core_area):
+                filled = None
+        if filled is not None:
+            region = filled  # a ring: centred on the disk it bounds
+        if filled is not None or _compact(self.config, region, core_area):
             tx, ty = 0.5 * (kw - 1), 0.5 * (kh - 1)
         else:
             # A spot touched by a highlight: the centre of the core's thickest part.
@@ -814,9 +850,15 @@ class SpotDetector:
         colour: np.ndarray | None,
         window: tuple[int, int, int, float],
         blobs: list[tuple[int, int, np.ndarray]],
+        *,
+        smooth: bool = False,
     ) -> tuple[Spot | None, bool]:
         """Measure the spot in ``window = (u, v, half, lo_frac)`` (centre pixel, half size,
         lower weight level / peak); return (spot or None, whether its blob touched the border).
+
+        A blob too spread for a spot may be a speckled one (dark grains break it up): it is
+        measured once more with the window smoothed over the grain (``smooth``), which keeps a
+        symmetric spot's level sets symmetric; a blob spread for another reason stays spread.
 
         Written flat, with few array operations: it runs a few times per frame and its cost
         is dominated by per-call overhead on these small windows.
@@ -827,8 +869,11 @@ class SpotDetector:
         y0, y1 = max(v - half, 0), min(v + half + 1, height)
         if x1 - x0 < 2 * self.config.ring_px + 3 or y1 - y0 < 2 * self.config.ring_px + 3:
             return None, False
-        s = signal[y0:y1, x0:x1].astype(np.float32, order="C")
+        window_raw = signal[y0:y1, x0:x1]  # the signal as sensed (clipping, instruments)
+        s = window_raw.astype(np.float32, order="C")
         rows, cols = s.shape
+        cx, cy = u - x0, v - y0  # the window's centre pixel (the expected spot)
+        ccx, ccy = min(cx, cols - 1), min(cy, rows - 1)  # ... as an index into the window
         geometry = _geometry(rows, cols, self.config.ring_px)
         learned = None if self.background is None else self.background.window(
             x0, y0, x1, y1, signal.shape)
@@ -837,15 +882,20 @@ class SpotDetector:
         if background is None:
             return None, False
         noise, level = background
+        if smooth:
+            s = cv2.GaussianBlur(s, (0, 0), self.config.speckle_smooth_px)
         headroom = None  # the least a clipped pixel rose above the learned tissue
         if raw is not None:
             against = self._against_learned(raw, learned, geometry, noise, lo_frac)
             if against is not None:
                 s, noise, headroom, offset = against
-                level = float(learned[min(v - y0, rows - 1), min(u - x0, cols - 1)]) + offset
-        peak, px, py = _core_peak(self.config, s, u - x0, v - y0)
+                level = float(learned[ccy, ccx]) + offset
+        peak, px, py = _core_peak(self.config, s, cx, cy)
         if peak < self.min_contrast or peak < self.config.min_snr * noise:
-            return None, False
+            # Perhaps the hole of a ring: its brightest pixel is further out.
+            peak, px, py = _inner_peak(self.config, s)
+            if peak < self.min_contrast or peak < self.config.min_snr * noise:
+                return None, False
         check_colour = colour is not None and self.min_channel_excess > 0.0
         if check_colour:
             block = colour[y0:y1, x0:x1]
@@ -856,13 +906,37 @@ class SpotDetector:
         hi = self.config.hi_frac * peak
         if headroom is not None:
             hi = min(hi, headroom)
+        if check_colour:
+            # Pixels clipped in every channel are a white highlight's core (the beam's own
+            # colour is not there): out of the spot, so that one merged with it is lopsided
+            # and measured by its symmetric part.  Unless the peak or the expected centre is
+            # one (a beam so bright that it clips all channels).
+            clip = self.config.clipped_level
+            white = cv2.inRange(block, (clip, clip, clip), (255, 255, 255))
+            if cv2.countNonZero(white) and not white.item(py, px) and not white.item(ccy, ccx):
+                s[white.view(bool)] = -np.inf
         blob, area, box = _low_blob(s, (px, py), peak, lo)
+        if not blob.item(ccy, ccx):
+            hole = _ring_hole(self.config, blob, ccx, ccy)
+            if hole is None:
+                if (px, py) != _core_peak(self.config, s, cx, cy)[1:]:
+                    return None, False  # the peak found further out is something else
+            else:
+                inner = hole.view(bool)
+                np.maximum(s, hi, out=s, where=inner)
+                blob |= hole
+                area += cv2.countNonZero(hole)
+                box = cv2.boundingRect(blob)
         weighted = None if _touches(self.config, box, s.shape) else _clipped(s, blob, box, lo, hi)
         asymmetry = math.inf if weighted is None else _skewness(weighted[3])
         if asymmetry > self.config.symmetrize_above:
             # Something touches the spot on one side (or runs off the window): keep the
             # point-symmetric part of the blob only.
-            blob, area, box = _symmetrized(self.config, s, blob, (px, py), peak)
+            plateau = None
+            if float(window_raw.min()) < self.config.instrument_frac * level:
+                # Cut by an instrument: centred on the plateau if saturated.
+                plateau = (window_raw >= self.config.clipped_level).view(np.uint8)
+            blob, area, box = _symmetrized(self.config, s, blob, (px, py), peak, plateau)
             if area == 0:
                 return None, False
             touches = _touches(self.config, box, s.shape)
@@ -873,6 +947,8 @@ class SpotDetector:
         if weighted is None:
             return None, True  # not isolated, or the window is too small
         weights, s_blob, inside, m = weighted
+        if _plateau_protrudes(self.config, window_raw, (px, py), (ccx, ccy)):
+            return None, False
         mass = m["m00"]
         if mass <= 0.0:
             return None, False
@@ -886,7 +962,10 @@ class SpotDetector:
             return None, False
         limit = _gaussian_spread_ratio(lo / peak, hi / peak) + self.config.spread_margin
         if _spread_ratio(m, lo, hi) > limit:
-            return None, False
+            if smooth or self.config.speckle_smooth_px <= 0.0:
+                return None, False
+            blobs.pop()
+            return self._measure(signal, colour, window, blobs, smooth=True)
         purity = 1.0
         if check_colour:
             excess = _channel_excess(self.config, block, others, (bx, by, bw, bh), weights, s_blob)
@@ -990,11 +1069,14 @@ class SpotDetector:
     def _other_backgrounds(
         self, block: np.ndarray, geometry: _Geometry
     ) -> tuple[tuple[int, float], tuple[int, float]]:
-        """The two non-spot channels of a colour window and their mean over its border."""
+        """The two non-spot channels of a colour window and their median over its border
+        (a median: an instrument or a highlight over part of the border does not shift it)."""
         chan = 1 if self.channel is None else self.channel
         first, second = (c for c in range(3) if c != chan)
-        means = cv2.mean(block, mask=geometry.ring_mask)
-        return (first, means[first]), (second, means[second])
+        border = block.reshape(-1, 3)[geometry.ring]
+        mid = border.shape[0] // 2
+        levels = np.partition(border[:, (first, second)], mid, axis=0)[mid]
+        return (first, float(levels[0])), (second, float(levels[1]))
 
 
 
@@ -1302,6 +1384,11 @@ def _subtract_background(
         # A corner grazing the aperture edge is harmless (medians); more is not.
         if np.count_nonzero(ring <= cfg.black_level) > cfg.max_black_frac * ring.size:
             return None
+    if check_black and float(ring.min()) < cfg.instrument_frac * max(top, bottom, left, right):
+        # An instrument over part of the border (lit, but far darker than tissue).
+        lit = ring >= cfg.instrument_frac * max(top, bottom, left, right)
+        if ring.size - np.count_nonzero(lit) > cfg.max_black_frac * ring.size:
+            return _subtract_lit_plane(cfg, s, geometry, lit)
     inconsistency = 0.5 * abs(top + bottom - left - right)
     if inconsistency > cfg.inconsistent_min:
         level, slope_x, slope_y, spread = _robust_plane(cfg,
@@ -1314,6 +1401,38 @@ def _subtract_background(
         residual = np.abs(ring - np.dot((level, slope_x, slope_y), geometry.ring_design))
         mid = residual.size // 2
         spread = float(np.partition(residual, mid)[mid])
+    s -= np.add.outer(slope_y * geometry.dy + level, slope_x * geometry.dx)
+    return _MAD_TO_SIGMA * spread, level
+
+
+def _subtract_lit_plane(
+    cfg: DetectorConfig, s: np.ndarray, geometry: _Geometry, lit: np.ndarray
+) -> tuple[float, float] | None:
+    """`_subtract_background` for a window whose border is partly covered by an instrument:
+    the plane through the lit border only, or None if less than ``cfg.min_lit_frac`` of the
+    border is lit.
+
+    A least-squares plane, refitted once without the pixels beyond 3 robust sigmas (a vessel
+    or a highlight on the border).  The dark part inside the window ends far below the
+    plane, out of the spot's blob; a spot cut by it is lopsided, and measured by its
+    point-symmetric part.
+    """
+    if np.count_nonzero(lit) < cfg.min_lit_frac * lit.size:
+        return None
+    ring = s.ravel()[geometry.ring][lit]
+    design = geometry.ring_design[:, lit].T
+    keep = np.ones(ring.size, bool)
+    for _ in range(2):
+        a, b = design[keep], ring[keep]
+        try:
+            coef = np.linalg.solve(a.T @ a, a.T @ b)  # least squares (normal equations, 3x3)
+        except np.linalg.LinAlgError:
+            return None  # the lit border is degenerate (one strip, a line)
+        residual = np.abs(ring - design @ coef)
+        kept = residual[keep]
+        spread = float(np.partition(kept, kept.size // 2)[kept.size // 2])
+        keep = residual <= 3.0 * _MAD_TO_SIGMA * max(spread, 0.5)
+    level, slope_x, slope_y = (float(c) for c in coef)
     s -= np.add.outer(slope_y * geometry.dy + level, slope_x * geometry.dx)
     return _MAD_TO_SIGMA * spread, level
 
@@ -1374,6 +1493,30 @@ def _low_blob(
     return mask[1:-1, 1:-1], area, box
 
 
+def _filled(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """The mask with its enclosed holes filled (uint8 0/1), and the number of hole pixels."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    filled = np.zeros_like(mask)
+    cv2.drawContours(filled, contours, -1, 1, cv2.FILLED)
+    return filled, cv2.countNonZero(filled) - cv2.countNonZero(mask)
+
+
+def _ring_hole(cfg: DetectorConfig, blob: np.ndarray, x: int, y: int) -> np.ndarray | None:
+    """The hole of a ring-shaped blob (a defocused beam's annulus) if it encloses (x, y).
+
+    A ring is measured as the disk it bounds: point-symmetric like the ring, so its
+    centroid is the beam's centre.  Only a hole holding the expected centre counts, and only
+    one of at least ``cfg.ring_hole_frac`` of the disk (a dark speckle grain is not a hole).
+    """
+    filled, holes = _filled(blob)
+    if holes == 0 or not filled.item(y, x) or blob.item(y, x):
+        return None
+    if holes < cfg.ring_hole_frac * (holes + cv2.countNonZero(blob)):
+        return None
+    filled -= blob
+    return filled
+
+
 def _touches(cfg: DetectorConfig, box: tuple[int, int, int, int], shape: tuple[int, int]) -> bool:
     """Whether a box reaches the border strips of a window of this shape."""
     x, y, width, height = box
@@ -1396,20 +1539,28 @@ def _clipped(
 
 
 def _symmetrized(cfg: DetectorConfig,
-    s: np.ndarray, blob: np.ndarray, peak_xy: tuple[int, int], peak: float
+    s: np.ndarray, blob: np.ndarray, peak_xy: tuple[int, int], peak: float,
+    plateau: np.ndarray | None = None,
 ) -> tuple[np.ndarray, int, tuple[int, int, int, int]]:
-    """The blob made point-symmetric about the centre of the half-peak region.
+    """The blob made point-symmetric about the centre of the half-peak region, or of the
+    saturated ``plateau`` (uint8 mask of the clipped pixels) holding the peak if given.
 
     A highlight or a ridge touching the spot on one side, or a vessel cutting into a flank,
     would bias the centroid; its mirror image is background, so it drops out.  The centre is
     rounded to the nearest half pixel, which moves the mask edge, where the weights are
-    small: it is only used when the blob is clearly lopsided.
+    small: it is only used when the blob is clearly lopsided.  A clipped spot's half-peak
+    region (half the clipped level, not of the true peak) is far wider than the beam's own
+    core: an instrument edge that leaves the plateau whole may cut it.
     """
     rows, cols = s.shape
     half_mask = np.zeros((rows + 2, cols + 2), np.uint8)
-    half_area, _, _, (hx, hy, hw, hh) = cv2.floodFill(
-        s, half_mask, peak_xy, 0, 0.5 * peak, 1e9, _MASK_FLAGS
-    )
+    if plateau is not None and plateau.item(peak_xy[1], peak_xy[0]):
+        half_area, _, _, (hx, hy, hw, hh) = cv2.floodFill(
+            plateau, half_mask, peak_xy, 0, 0, 0, _MASK_FLAGS)
+    else:
+        half_area, _, _, (hx, hy, hw, hh) = cv2.floodFill(
+            s, half_mask, peak_xy, 0, 0.5 * peak, 1e9, _MASK_FLAGS
+        )
     core = half_mask[1 + hy : 1 + hy + hh, 1 + hx : 1 + hx + hw]
     if _compact(cfg, core, half_area):
         m = cv2.moments(core, True)
@@ -1426,6 +1577,43 @@ def _symmetrized(cfg: DetectorConfig,
         part = blob[r0 : r1 + 1, c0 : c1 + 1]
         symmetric[r0 : r1 + 1, c0 : c1 + 1] = part & part[::-1, ::-1]
     return symmetric, cv2.countNonZero(symmetric), cv2.boundingRect(symmetric)
+
+
+def _plateau_protrudes(cfg: DetectorConfig, raw: np.ndarray, peak_xy: tuple[int, int],
+                       centre_xy: tuple[int, int]) -> bool:
+    """Whether the saturated plateau holding the peak (in the raw window) has a protrusion:
+    a saturated highlight merged with a saturated spot.
+
+    A clipped spot's plateau is an ellipse (its farthest pixel from its centroid is ~1-1.4
+    equivalent radii away, more when ragged with speckle; a ring's plateau counts with its
+    hole, and one that does not hold the window centre ``centre_xy`` is not judged: a broken
+    ring's); a streak joined to it reaches much further, and moves the spot's centre by up to
+    several pixels.  Such a spot is reported lost rather than biased.
+    """
+    px, py = peak_xy
+    if raw.item(py, px) < cfg.clipped_level:
+        return False
+    rows, cols = raw.shape
+    mask = np.zeros((rows + 2, cols + 2), np.uint8)
+    plateau = (raw >= cfg.clipped_level).view(np.uint8)
+    area, _, _, (_, _, width, height) = cv2.floodFill(plateau, mask, peak_xy, 0, 0, 0,
+                                                     _MASK_FLAGS)
+    if area < cfg.plateau_min_px or area >= cfg.plateau_fill * width * height:
+        return False  # small, or filling its box like an ellipse (pi / 4): the common case
+    region, holes = _filled(mask[1:-1, 1:-1])  # a ring's plateau: the disk it bounds
+    if not region.item(centre_xy[1], centre_xy[0]):
+        return False  # the plateau of a (broken) ring, around the centre, not on it
+    area += holes
+    ys, xs = np.nonzero(region)
+    farthest = float(np.sqrt(((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2).max()))
+    return math.sqrt(area / math.pi) < cfg.plateau_roundness * farthest
+
+
+def _inner_peak(cfg: DetectorConfig, s: np.ndarray) -> tuple[float, int, int]:
+    """Maximum of the signal inside the window's border strips: value and location."""
+    r = cfg.ring_px
+    _, peak, _, (px, py) = cv2.minMaxLoc(s[r:-r, r:-r])
+    return float(peak), px + r, py + r
 
 
 def _core_peak(cfg: DetectorConfig, s: np.ndarray, cx: int, cy: int) -> tuple[float, int, int]:

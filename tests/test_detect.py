@@ -454,3 +454,24 @@ def test_spot_is_a_frozen_value() -> None:
         spot.u = 3.0  # type: ignore[misc]
     assert spot.sigma_major_px == 0.0  # default covariance
     assert Spot(1.0, 2.0, 2.0, 1.0, 50.0, cov_px2=(4.0, 0.0, 1.0)).sigma_major_px == 2.0
+
+
+def test_spot_next_to_an_instrument_is_measured() -> None:
+    """An instrument (lit, but far darker than tissue) over part of the window border is
+    left out of the background plane: a spot next to it, partly hidden by it, is measured.
+    A black region (outside the aperture) still is not (test above)."""
+    rng = np.random.default_rng(12)
+    scene = sp.make_scene(rng, black=False)
+    detector = SpotDetector()
+    for u in (391.0, 392.5, 394.0):  # the edge 6-9 px away, beyond the saturated core
+        spot = sp.SpotSpec(u, 300.0, 2.5, 2.5, 0.0, 300.0)
+        image = sp.render(scene, rng, (spot,)).astype(np.float32)
+        image[:, 400:] *= 0.15  # the instrument beyond column 400 hides tissue and spot
+        image = np.rint(image).astype(np.uint8)
+        for mono in (False, True):
+            frame = sp.to_gray(image) if mono else image
+            found = detector.detect_full(frame)
+            assert found is not None, (u, mono)
+            assert math.hypot(found.u - spot.u, found.v - spot.v) < 0.3, (u, mono)
+            tracked = detector.detect_roi(frame, u + 1.0, 300.5)
+            assert tracked is not None and abs(tracked.u - found.u) < 0.05

@@ -24,13 +24,13 @@ _SHAPE = (240, 320)
 _FRAMES = 8
 # Not at the goal yet on these frames (see the README table for the full benchmark).
 _BELOW_GOAL = {
-    "gauss_sigma2-4", "gauss_sigma4-8", "ring", "speckle", "motion_blur", "bgr_green",
+    "gauss_sigma2-4", "gauss_sigma4-8", "speckle", "motion_blur", "bgr_green",
     "bgr_red", "bayer", "uint16", "exposure_change", "specular_near",
-    "specular_near_grey", "vessel_across", "occlusion", "gradient_vignetting", "low_contrast",
+    "specular_near_grey", "vessel_across", "gradient_vignetting", "low_contrast",
 }
-# Lost spots accepted by the basic test (occlusion: the edge cuts the measurement window;
-# low contrast: below the detection threshold, see the README).
-_MAY_LOSE = {"ring": 8, "speckle": 3, "bgr_red": 4, "specular_near": 2, "occlusion": 8,
+# Lost spots accepted by the basic test (low contrast: below the detection threshold, see
+# the README).
+_MAY_LOSE = {"speckle": 1, "bgr_red": 4, "specular_near": 2,
              "low_contrast": 8}
 
 
@@ -125,6 +125,23 @@ def test_generator_bayer_is_opencv_naming() -> None:
     u, v = (round(c) for c in frame.truth)
     b, g, r = (float(x) for x in bgr[v, u])
     assert g > b and g > r  # the green beam is green once decoded with OpenCV's name
+
+
+def test_ablations_keep_the_scene_and_remove_one_error_source() -> None:
+    real = sf.make_frame("gauss_sigma2-4", 7, shape=_SHAPE)
+    flat = sf.make_frame("gauss_sigma2-4", 7, shape=_SHAPE, texture=False)
+    clean = sf.make_frame("gauss_sigma2-4", 7, shape=_SHAPE, sensor_noise=False)
+    assert real.truth == flat.truth == clean.truth and real.params == clean.params
+
+    def fine_detail(image: np.ndarray) -> float:  # texture and noise, not illumination
+        corner = image[:60, :80].astype(np.float32)
+        return float(np.std(corner - cv2.GaussianBlur(corner, (0, 0), 6.0)))
+
+    both = sf.make_frame("gauss_sigma2-4", 7, shape=_SHAPE, texture=False, sensor_noise=False)
+    # What is left in ``both`` is vessels and quantisation.
+    assert fine_detail(flat.image) < 0.9 * fine_detail(real.image)
+    assert fine_detail(clean.image) < 0.8 * fine_detail(real.image)
+    assert fine_detail(both.image) < 0.8 * min(fine_detail(flat.image), fine_detail(clean.image))
 
 
 def test_crlb_is_reported() -> None:
