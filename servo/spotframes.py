@@ -371,8 +371,11 @@ class _Scene:
     noise_bank: list[np.ndarray] | None = None
 
 
-def _scene(rng: np.random.Generator, cond: Condition, shape, beam: _Beam | None) -> _Scene:
-    albedo = _tissue(rng, shape)
+def _scene(rng: np.random.Generator, cond: Condition, shape, beam: _Beam | None,
+           texture: bool = True) -> _Scene:
+    albedo = _tissue(rng, shape)  # drawn even when not used: the same frames otherwise
+    if not texture:
+        albedo = np.ones_like(albedo)
     tint = _TISSUE_BGR * rng.uniform(0.85, 1.15, 3).astype(np.float32)
     illum = _illumination(rng, shape, cond.gradient, cond.vignetting)
     level = rng.uniform(0.7, 1.15)
@@ -523,6 +526,7 @@ def _crlb(scene: _Scene, cond: Condition, beam: _Beam, peak: float, gain: float,
 def make_sequence(
     condition: str, seed: int, count: int, *, shape: tuple[int, int] = SHAPE,
     speed_px: tuple[float, float] = (0.3, 3.0), crlb: bool = False,
+    texture: bool = True, sensor_noise: bool = True,
 ) -> list[Frame]:
     """``count`` frames of one scene, the spot moving along a straight path.
 
@@ -530,6 +534,11 @@ def make_sequence(
     and, for ``exposure_change``, a fresh exposure gain; the background, its highlights and
     vessels are the scene's (highlights, a vessel across the spot and the occluding edge are
     placed for the first position).  ``crlb`` computes :attr:`Frame.crlb_px` (slower).
+
+    Ablations, for telling error sources apart (the same scenes, beams and draws):
+    ``texture=False`` makes the tissue albedo uniform (vessels, illumination and highlights
+    stay); ``sensor_noise=False`` gives the noise-free expected frame (still clipped and
+    quantised).
     """
     if condition not in CONDITIONS:
         raise ValueError(f"unknown condition {condition!r}; known: {sorted(CONDITIONS)}")
@@ -543,7 +552,7 @@ def make_sequence(
     heading = rng.uniform(0, 2 * math.pi)
     du, dv = step * math.cos(heading), step * math.sin(heading)
     first = None if cond.spot == "none" else _draw_beam(rng, cond, u0, v0)
-    scene = _scene(rng, cond, shape, first)
+    scene = _scene(rng, cond, shape, first, texture)
     chan = _BEAMS[cond.beam][1] if cond.output in ("bgr", "bayer") else None
     frames = []
     for i in range(count):
@@ -573,6 +582,8 @@ def make_sequence(
             window = (slice(max(round(beam.v) - reach, 0), round(beam.v) + reach + 1),
                       slice(max(round(beam.u) - reach, 0), round(beam.u) + reach + 1))
         frame01 = _sense(expected, scene, rng, window)
+        if not sensor_noise:
+            frame01 = np.clip(expected, 0.0, 1.0).astype(np.float32)
         image = _format(frame01, cond, scene)
         bound = math.nan
         if crlb and beam is not None:
@@ -599,6 +610,8 @@ def make_sequence(
 
 
 def make_frame(condition: str, seed: int, *, shape: tuple[int, int] = SHAPE,
-               crlb: bool = False) -> Frame:
-    """One frame of ``condition`` (a key of :data:`CONDITIONS`), deterministic from ``seed``."""
-    return make_sequence(condition, seed, 1, shape=shape, crlb=crlb)[0]
+               crlb: bool = False, texture: bool = True, sensor_noise: bool = True) -> Frame:
+    """One frame of ``condition`` (a key of :data:`CONDITIONS`), deterministic from ``seed``
+    (ablations: see :func:`make_sequence`)."""
+    return make_sequence(condition, seed, 1, shape=shape, crlb=crlb, texture=texture,
+                         sensor_noise=sensor_noise)[0]

@@ -39,6 +39,19 @@ def test_simulate_rejects_bad_arguments(tmp_path):
     assert r.returncode == 2 and "gain" in r.stderr
 
 
+def test_detector_benchmark_prints_strict_json():
+    r = _run(["tools.detector_benchmark", "--frames", "4", "--seq", "4", "--learn",
+              "--only", "gauss_sigma1-2", "no_spot"])
+    assert r.returncode == 0, r.stderr
+    b = loads_strict(r.stdout)
+    assert b["tracking_learns_background"] is True and b["frames_per_scene"] == 4
+    spot, empty = b["conditions"]["gauss_sigma1-2"], b["conditions"]["no_spot"]
+    assert spot["frames"] == 4 and spot["ours"]["lost"] == 0 and spot["ours"]["median_px"] < 0.2
+    assert empty["ours"]["false_spots"] == 0 and empty["ours"]["median_px"] is None
+    r = _run(["tools.detector_benchmark", "--only", "nope"])
+    assert r.returncode == 2 and "unknown conditions" in r.stderr
+
+
 def test_bench_prints_json():
     r = _run(["tools.engine_benchmark", "--quick"])
     assert r.returncode == 0, r.stderr

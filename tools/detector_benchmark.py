@@ -1,6 +1,7 @@
 """Spot detection on independent frames: our detector against two references (JSON).
 
-    python -m tools.detector_benchmark [--quick] [--frames N] [--seq N]
+    python -m tools.detector_benchmark [--quick] [--frames N] [--seq N] [--only COND ...]
+                                       [--ablate texture|noise|both] [--learn]
 
 Frames come from :mod:`servo.spotframes` (not from :mod:`servo.sim.render`), per condition,
 as sequences of one scene with the spot moving along a straight path.  For every condition
@@ -19,6 +20,13 @@ frame (ms).  Methods, all in the same run and on the same frames:
 * ``centroid``: intensity-weighted centroid of the pixels above mean + 3 std in a 41x41
   window around the brightest pixel (of a 3x3-blurred image), reported only when that pixel
   is 20 grey levels above the window's median.
+
+``--learn`` makes the tracking detector learn the tissue under the spot
+(``learn_background=True``, as the servo loop does); it needs scenes long enough for the
+spot to uncover its window (``--seq 60``).
+
+``--ablate`` runs the same frames with a uniform tissue albedo (``texture``), without sensor
+noise (``noise``) or both, to tell the error sources apart.
 
 The references see the same 8-bit signal channel as ours (the beam's channel of a BGR or
 demosaiced Bayer frame, 16-bit and float frames scaled to 0..255).  Output: strict JSON.
@@ -95,12 +103,13 @@ def _centroid(image: np.ndarray, half: int = 20, k: float = 3.0) -> tuple[float,
 OPTIONS = {"max_size_px": 10.0}
 
 
-def _ours(frame: Frame) -> SpotDetector:
+def _ours(frame: Frame, *, learn: bool = False) -> SpotDetector:
     return SpotDetector(
         **OPTIONS,
         channel=frame.channel,
         bayer=frame.bayer,
         white_level=None if frame.image.dtype == np.uint8 else frame.white_level,
+        learn_background=learn,
     )
 
 
@@ -133,7 +142,8 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t
 
 
-def run_condition(name: str, frames: int, seq: int) -> dict:
+def run_condition(name: str, frames: int, seq: int, ablate: str | None = None,
+                  learn: bool = False) -> dict:
     blob = _blob_detector()
     acc = {m: {"errors": [], "lost": 0, "false": 0, "times": []}
            for m in ("ours", "simple_blob", "centroid")}
@@ -143,9 +153,11 @@ def run_condition(name: str, frames: int, seq: int) -> dict:
     crlb: list[float] = []
     done, seed = 0, 0
     while done < frames:
-        sequence = make_sequence(name, seed, min(seq, frames - done), crlb=seed % 3 == 0)
+        sequence = make_sequence(name, seed, min(seq, frames - done), crlb=seed % 3 == 0,
+                                 texture=ablate not in ("texture", "both"),
+                                 sensor_noise=ablate not in ("noise", "both"))
         seed += 1
-        tracker = _ours(sequence[0])
+        tracker = _ours(sequence[0], learn=learn)
         for frame in sequence:
             done += 1
             if math.isfinite(frame.crlb_px):
@@ -214,6 +226,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=None, help="frames per condition (300)")
     parser.add_argument("--seq", type=int, default=10, help="frames per scene (10)")
     parser.add_argument("--only", nargs="*", default=None, help="conditions to run")
+    parser.add_argument("--learn", action="store_true",
+                        help="tracking learns the tissue under the spot (learn_background, as "
+                             "the servo loop does); use with a long --seq")
+    parser.add_argument("--ablate", choices=("texture", "noise", "both"), default=None,
+                        help="the same frames with a uniform tissue albedo, without sensor "
+                             "noise, or both (to tell error sources apart)")
     args = parser.parse_args(argv)
     frames = args.frames or (40 if args.quick else 300)
     if frames < 1 or args.seq < 1:
@@ -223,8 +241,11 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown conditions {unknown}; known: {sorted(CONDITIONS)}")
     cv2.setNumThreads(1)
-    out = {"frames_per_condition": frames, "grey_640x480": _grey_timing(3 if args.quick else 10),
-           "conditions": {name: run_condition(name, frames, args.seq) for name in names}}
+    out = {"frames_per_condition": frames, "frames_per_scene": args.seq,
+           "ablation": args.ablate, "tracking_learns_background": args.learn,
+           "grey_640x480": _grey_timing(3 if args.quick else 10),
+           "conditions": {name: run_condition(name, frames, args.seq, args.ablate, args.learn)
+                          for name in names}}
     json.dump(out, sys.stdout, indent=1, allow_nan=False)
     sys.stdout.write("\n")
     return 0
