@@ -766,13 +766,17 @@ class Console:
         return d
 
     def camera_health(self) -> dict:
-        """Per camera: frames, dropped and late frames, last pair skew, frame age (ms)."""
+        """Per camera: frames, dropped and late frames, last pair skew, frame age (ms), and
+        the last spot's exposure (``spot``: saturation, contrast, advice; see
+        :meth:`servo.loop.ServoLoop.spot_exposure`)."""
         ages = self.loop.frame_ages_s
+        exposure = self.loop.spot_exposure()
         out = {}
         for c, st in self.bench.cameras.stats().items():
             d = st.to_json()
             age = ages.get(c)
             d["age_ms"] = None if age is None else round(age * 1e3, 1)
+            d["spot"] = exposure.get(c)
             out[c] = d
         return out
 

@@ -41,7 +41,7 @@ from .control import (
     StereoEpipolarLaw,
     StereoLinearLaw,
 )
-from .detect import Spot, SpotDetector
+from .detect import Spot, SpotDetector, exposure_advice
 from .devices import Bench, Frame, GroundTruth
 from .dose import DoseTracker
 from .geometry import pixels2bearings
@@ -484,6 +484,30 @@ class ServoLoop:
         """Whether the spot detectors learn the tissue under the spot
         (``LoopConfig.learn_background``; never with tissue tracking)."""
         return any(d.background is not None for d in self._detectors.values())
+
+    def spot_exposure(self) -> dict[str, dict | None]:
+        """Per camera, the exposure of the last spot seen: ``{"saturation", "contrast",
+        "advice"}`` with ``advice`` ``"saturated"``, ``"too_dim"`` or None
+        (:func:`servo.detect.exposure_advice`, by that camera's detector thresholds); None
+        without a spot (or a spot from a custom ``detect`` that reports no exposure).
+
+        ``saturation`` is the fraction of the spot's pixels clipped, ``contrast`` its peak
+        over the local background.  Read from any thread: each step replaces the spots.
+        """
+        spots = self.last_spots
+        out: dict[str, dict | None] = {}
+        for c in self.camera_names:
+            spot = spots.get(c)
+            if not isinstance(spot, Spot) or not (
+                    math.isfinite(spot.saturation) and math.isfinite(spot.contrast)
+                    and spot.contrast > 0.0):
+                out[c] = None
+                continue
+            advice = exposure_advice(spot, self._detectors[c].config)
+            out[c] = {"saturation": round(spot.saturation, 3),
+                      "contrast": round(spot.contrast, 3),
+                      "advice": None if advice is None else advice[0]}
+        return out
 
     def heartbeat(self, fire: bool) -> None:
         """Operator presence (every 100 ms from the page); ``fire``: hold-to-fire pressed."""

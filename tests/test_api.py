@@ -95,6 +95,16 @@ def test_state_has_the_documented_fields(client):
     assert s["loop_hz"] > 100 and s["fps"] >= 25
 
 
+def test_state_gives_each_spots_exposure_advice(client):
+    """The simulated spot is clipped over about half of its pixels: "saturated"."""
+    s = _wait(client, lambda s: all(s["cameras"][c]["spot"] for c in ("left", "right")))
+    for cam in ("left", "right"):
+        spot = s["cameras"][cam]["spot"]
+        assert set(spot) == {"saturation", "contrast", "advice"}
+        assert 0.25 < spot["saturation"] <= 1.0 and spot["contrast"] > 0.25
+        assert spot["advice"] == "saturated"
+
+
 def test_click_target_converges_in_both_images(client):
     r = client.post("/api/target", json={"camera": "left", "u": 250.0, "v": 190.0}, headers=H)
     assert r.status_code == 200, r.text

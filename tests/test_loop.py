@@ -230,3 +230,22 @@ def test_camera_slower_than_the_loop(bench_and_cal):
     assert "spot_lost" in tel[-1].faults, tel[-1]
     with pytest.raises(ValueError, match="camera_fps"):
         SimulatedBench(render=None, camera_fps=0.0)
+
+
+def test_spot_exposure_advice_per_camera(bench_and_cal):
+    """The loop reports each camera's last spot's saturation, contrast and advice, by that
+    camera's detector thresholds; no spot, no advice."""
+    from servo.detect import Spot
+
+    bench, cal = bench_and_cal
+    loop = ServoLoop(bench, calibration=cal, config=LoopConfig(mode="stereo"))
+    loop.step()
+    exposure = loop.spot_exposure()
+    for cam in ("left", "right"):
+        assert exposure[cam]["advice"] == "saturated"  # the simulated spot clips
+        assert exposure[cam]["saturation"] > 0.25
+    dim = Spot(u=1.0, v=1.0, size_px=2.0, confidence=0.5, peak=20.0, background=150.0,
+               contrast=20.0 / 150.0)
+    loop.last_spots = {"left": dim, "right": None}
+    assert loop.spot_exposure() == {
+        "left": {"saturation": 0.0, "contrast": 0.133, "advice": "too_dim"}, "right": None}

@@ -74,7 +74,21 @@ function renderCameraHealth(cameras) {
       `age ${h.age_ms === null ? "–" : fmt(h.age_ms, 0)} ms`;
     setText(el, text);
     setData(el, "state", h.dropped > 0 || h.late > 0 ? "warn" : "ok");
+    renderSpotExposure(cam, h.spot);
   }
+}
+
+/** The exposure advice of a camera's spot ("spot saturated 62 %", "spot too dim 0.12"). */
+function renderSpotExposure(cam, spot) {
+  const el = document.getElementById(`spotexp-${cam}`);
+  if (!el) return;
+  const advice = spot ? spot.advice : null;
+  let text = "";
+  if (advice === "saturated") text = `spot saturated ${fmt(100 * spot.saturation, 0)} %`;
+  else if (advice === "too_dim") text = `spot too dim: contrast ${fmt(spot.contrast, 2)}`;
+  setText(el, text);
+  setData(el, "advice", advice || "none");
+  if (el.hidden !== !advice) el.hidden = !advice;
 }
 
 /** Laser indicator, fault banner, control (watching) banner, zone list: from telemetry. */

@@ -196,6 +196,21 @@ def test_live_images(page, server: ConsoleServer):
         text = page.get_by_test_id(f"camhealth-{cam}").inner_text()
         assert re.fullmatch(r"dropped \d+ · late \d+ · skew [\d.]+ ms · age \d+ ms", text), text
         assert st["cameras"][cam]["dropped"] == 0
+        # ... and the exposure advice of its spot (the simulated spot clips).
+        advice = page.get_by_test_id(f"spotexp-{cam}")
+        advice.wait_for(state="visible", timeout=5_000)
+        assert re.fullmatch(r"spot saturated \d+ %", advice.inner_text()), advice.inner_text()
+        assert advice.get_attribute("data-advice") == "saturated"
+        # The caption stays one line with it, and with the cursor read-out of a pointer over
+        # the image: a read-out that appears must not move the image (a click aimed from
+        # the pane's geometry would land a line lower).
+        page.mouse.move(*image_to_client(pane_geometry(page, cam), 320.0, 240.0))
+        page.wait_for_function(f"document.getElementById('cursor-{cam}').textContent !== ''")
+        lines = page.evaluate(f"""(() => {{
+            const f = document.querySelector('[data-camera="{cam}"] figcaption');
+            const lineHeight = parseFloat(getComputedStyle(f).fontSize) * 1.6;
+            return f.getBoundingClientRect().height / lineHeight; }})()""")
+        assert lines <= 1.0, f"the {cam} caption wraps ({lines:.2f} line heights)"
     page.wait_for_function(
         "document.getElementById('calibration-health').textContent.startsWith('calib ')")
     assert page.get_by_test_id("calibration-health").get_attribute("data-state") == "ok"
