@@ -48,7 +48,10 @@ Ground truth
     the visible part.  ``Frame.crlb_px`` is the Cramer-Rao bound of the position (px,
     sqrt of the trace of the inverse Fisher information of (u, v) from the noise-free
     frame and the sensor's noise variance; saturated pixels carry no information): no
-    unbiased estimator has a smaller RMS error.
+    unbiased estimator has a smaller RMS error.  ``Frame.hidden``: the beam lifts almost no
+    pixel of the noise-free signal channel above the noise (on tissue that a high
+    exposure clips, ``exposure_change``): it is not in the image, and the right answer is
+    no spot.
 
 Use :func:`make_frame` for one frame of a condition, :func:`make_sequence` for frames of
 one scene with the spot moving along a known path (tracking), :data:`CONDITIONS` for the
@@ -63,9 +66,11 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-__all__ = ["CONDITIONS", "Frame", "make_frame", "make_sequence"]
+__all__ = ["CONDITIONS", "HIDDEN_BELOW_PX", "Frame", "make_frame", "make_sequence"]
 
 SHAPE = (480, 640)
+# A beam that lifts fewer pixels than this above the noise is not in the image (Frame.hidden).
+HIDDEN_BELOW_PX = 3
 
 _TISSUE_BGR = np.array([0.42, 0.40, 0.70], np.float32)  # pink, relative to full scale
 _VESSEL_ABSORB = np.array([0.9, 1.0, 0.35], np.float32)
@@ -169,6 +174,15 @@ class Frame:
     bayer: str | None  # OpenCV Bayer pattern name of a raw frame
     crlb_px: float = math.nan  # Cramer-Rao bound of the position (px); nan without a spot
     params: dict[str, float | str] = field(default_factory=dict)
+
+    @property
+    def hidden(self) -> bool:
+        """The beam is in the scene but not in the image: it raises fewer than
+        :data:`HIDDEN_BELOW_PX` pixels of the noise-free signal channel by 3 noise sigmas
+        (``params["visible_px"]``), e.g. on tissue clipped by a high exposure.  No detector
+        can see it: not reporting it is right, and a spot reported on it is a guess."""
+        return self.truth is not None and int(self.params.get("visible_px", 1 << 30)) < (
+            HIDDEN_BELOW_PX)
 
 
 # ---------------------------------------------------------------------- background
@@ -484,6 +498,21 @@ def _format(frame01: np.ndarray, cond: Condition, scene: _Scene) -> np.ndarray:
     return raw
 
 
+def _visible_px(expected: np.ndarray, scene: _Scene, gain: float, window,
+                chan: int | None) -> int:
+    """Pixels of the spot's window in which the spot raises the noise-free, clipped signal
+    channel by more than 3 noise sigmas: 0 when the tissue around it is clipped as well
+    (then no detector can see it)."""
+    rows, cols = window
+    with_spot = expected[rows, cols]
+    without = scene.base[rows, cols] * np.float32(gain)
+    if with_spot.ndim == 3:
+        with_spot, without = with_spot[:, :, chan], without[:, :, chan]
+    without = np.clip(without, 0.0, 1.0)
+    sigma = np.sqrt(without * scene.full_well + scene.read_e**2) / scene.full_well
+    return int(np.count_nonzero(np.clip(with_spot, 0.0, 1.0) - without > 3.0 * sigma))
+
+
 def _grey_weights(cond: Condition) -> np.ndarray | None:
     if cond.output in ("grey", "uint16", "float"):
         return _LUMA
@@ -603,7 +632,8 @@ def make_sequence(
         params: dict[str, float | str] = {"peak": peak, "gain": gain}
         if beam is not None:
             params.update(kind=beam.kind, sigma_px=beam.sigma_major, radius_px=beam.radius,
-                          blur_px=math.hypot(*beam.blur))
+                          blur_px=math.hypot(*beam.blur),
+                          visible_px=_visible_px(expected, scene, gain, window, chan))
         frames.append(Frame(image, truth, condition, _white(cond.output), chan, scene.bayer,
                             bound, params))
     return frames

@@ -50,7 +50,7 @@ def _run(condition: str) -> tuple[np.ndarray, int, int]:
         errors, lost, false = [], 0, 0
         for frame in sf.make_sequence(condition, 0, _FRAMES, shape=_SHAPE):
             spot = _detector(frame).detect_full(frame.image)
-            if frame.truth is None:
+            if frame.truth is None or frame.hidden:  # not in the image: nothing to report
                 false += spot is not None
             elif spot is None:
                 lost += 1
@@ -142,6 +142,26 @@ def test_ablations_keep_the_scene_and_remove_one_error_source() -> None:
     assert fine_detail(flat.image) < 0.9 * fine_detail(real.image)
     assert fine_detail(clean.image) < 0.8 * fine_detail(real.image)
     assert fine_detail(both.image) < 0.8 * min(fine_detail(flat.image), fine_detail(clean.image))
+
+
+def test_hidden_spot_is_one_the_image_does_not_show() -> None:
+    """``Frame.hidden`` marks a beam on tissue that the exposure clips: the frame equals the
+    same frame without the beam wherever the tissue is not clipped by itself; a visible
+    spot lifts hundreds of pixels."""
+    frames = [f for seed in (8, 9) for f in sf.make_sequence("exposure_change", seed, 10,
+                                                             shape=_SHAPE)]
+    hidden = [f for f in frames if f.hidden]
+    visible = [f for f in frames if not f.hidden]
+    assert hidden and visible
+    for frame in hidden:
+        assert frame.params["gain"] > 1.5 and frame.params["visible_px"] < sf.HIDDEN_BELOW_PX
+        u, v = (round(c) for c in frame.truth)
+        core = frame.image[v - 1 : v + 2, u - 1 : u + 2]
+        ring = frame.image[v - 12 : v + 13, u - 12 : u + 13]
+        assert core.min() == 255 and np.median(ring) == 255  # tissue clipped around it
+    assert min(f.params["visible_px"] for f in visible) > 20
+    assert not any(f.hidden for f in sf.make_sequence("gauss_sigma2-4", 0, 10, shape=_SHAPE))
+    assert not sf.make_frame("no_spot", 0, shape=_SHAPE).hidden
 
 
 def test_crlb_is_reported() -> None:

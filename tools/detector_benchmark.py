@@ -7,7 +7,9 @@ Frames come from :mod:`servo.spotframes` (not from :mod:`servo.sim.render`), per
 as sequences of one scene with the spot moving along a straight path.  For every condition
 and method: median, 99th percentile and max error (px) against the beam centre, spots lost
 (a count), false spots (frames without a spot where one was reported), and the time per
-frame (ms).  Methods, all in the same run and on the same frames:
+frame (ms).  ``hidden_spots`` counts frames whose spot is not in the image
+(``servo.spotframes.Frame.hidden``: on tissue a high exposure clips): they count as frames
+without a spot (not lost when missed, a false spot when one is reported).  Methods, all in the same run and on the same frames:
 
 * ``ours``: :class:`servo.detect.SpotDetector` with ``max_size_px=10`` (the frames hold
   spots up to sigma 8 px; the default, 6, is cheaper on the full frame), full-frame
@@ -126,9 +128,11 @@ def _stats(errors: list[float], lost: int, false: int, times: list[float]) -> di
     return out
 
 
-def _score(found, truth, errors: list[float]) -> tuple[int, int]:
-    """(lost, false) increments; appends the error."""
-    if truth is None:
+def _score(found, frame: Frame, errors: list[float]) -> tuple[int, int]:
+    """(lost, false) increments; appends the error.  A hidden spot (``Frame.hidden``: not
+    in the image) counts as no spot: reporting one there is a false spot."""
+    truth = frame.truth
+    if truth is None or frame.hidden:
         return 0, int(found is not None)
     if found is None:
         return 1, 0
@@ -151,7 +155,7 @@ def run_condition(name: str, frames: int, seq: int, ablate: str | None = None,
     track_lost = track_false = 0
     roi_times: list[float] = []
     crlb: list[float] = []
-    done, seed = 0, 0
+    done, seed, hidden = 0, 0, 0
     while done < frames:
         sequence = make_sequence(name, seed, min(seq, frames - done), crlb=seed % 3 == 0,
                                  texture=ablate not in ("texture", "both"),
@@ -160,13 +164,14 @@ def run_condition(name: str, frames: int, seq: int, ablate: str | None = None,
         tracker = _ours(sequence[0], learn=learn)
         for frame in sequence:
             done += 1
+            hidden += frame.hidden
             if math.isfinite(frame.crlb_px):
                 crlb.append(frame.crlb_px)
             detector = _ours(frame)
             spot, dt = _timed(detector.detect_full, frame.image)
             a = acc["ours"]
             a["times"].append(dt)
-            lost, false = _score(None if spot is None else (spot.u, spot.v), frame.truth,
+            lost, false = _score(None if spot is None else (spot.u, spot.v), frame,
                                  a["errors"])
             a["lost"] += lost
             a["false"] += false
@@ -175,7 +180,7 @@ def run_condition(name: str, frames: int, seq: int, ablate: str | None = None,
             if had_track and tracked is not None:
                 roi_times.append(dt)
             lost, false = _score(None if tracked is None else (tracked.u, tracked.v),
-                                 frame.truth, track_errors)
+                                 frame, track_errors)
             track_lost += lost
             track_false += false
             signal = _signal8(frame)
@@ -184,10 +189,11 @@ def run_condition(name: str, frames: int, seq: int, ablate: str | None = None,
                 found, dt = _timed(fn, signal)
                 a = acc[method]
                 a["times"].append(dt)
-                lost, false = _score(found, frame.truth, a["errors"])
+                lost, false = _score(found, frame, a["errors"])
                 a["lost"] += lost
                 a["false"] += false
     result = {"description": CONDITIONS[name].description, "frames": done,
+              "hidden_spots": hidden,
               "crlb_median_px": round(float(np.median(crlb)), 4) if crlb else None}
     for method, a in acc.items():
         result[method] = _stats(a["errors"], a["lost"], a["false"], a["times"])
