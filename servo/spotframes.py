@@ -48,10 +48,10 @@ Ground truth
     the visible part.  ``Frame.crlb_px`` is the Cramer-Rao bound of the position (px,
     sqrt of the trace of the inverse Fisher information of (u, v) from the noise-free
     frame and the sensor's noise variance; saturated pixels carry no information): no
-    unbiased estimator has a smaller RMS error.  ``Frame.hidden``: the beam lifts almost no
-    pixel of the noise-free signal channel above the noise (on tissue that a high
-    exposure clips, ``exposure_change``): it is not in the image, and the right answer is
-    no spot.
+    unbiased estimator has a smaller RMS error.  ``Frame.hidden``: the clipped, noise-free
+    frame shows the beam at a signal-to-noise ratio below 5 even to an ideal matched filter
+    (on tissue that a high exposure clips, ``exposure_change``): it is not in the image,
+    and the right answer is no spot.
 
 Use :func:`make_frame` for one frame of a condition, :func:`make_sequence` for frames of
 one scene with the spot moving along a known path (tracking), :data:`CONDITIONS` for the
@@ -66,11 +66,11 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-__all__ = ["CONDITIONS", "HIDDEN_BELOW_PX", "Frame", "make_frame", "make_sequence"]
+__all__ = ["CONDITIONS", "HIDDEN_BELOW_SNR", "Frame", "make_frame", "make_sequence"]
 
 SHAPE = (480, 640)
-# A beam that lifts fewer pixels than this above the noise is not in the image (Frame.hidden).
-HIDDEN_BELOW_PX = 3
+# A beam seen at a lower signal-to-noise ratio than this is not in the image (Frame.hidden).
+HIDDEN_BELOW_SNR = 5.0
 
 _TISSUE_BGR = np.array([0.42, 0.40, 0.70], np.float32)  # pink, relative to full scale
 _VESSEL_ABSORB = np.array([0.9, 1.0, 0.35], np.float32)
@@ -177,12 +177,13 @@ class Frame:
 
     @property
     def hidden(self) -> bool:
-        """The beam is in the scene but not in the image: it raises fewer than
-        :data:`HIDDEN_BELOW_PX` pixels of the noise-free signal channel by 3 noise sigmas
-        (``params["visible_px"]``), e.g. on tissue clipped by a high exposure.  No detector
-        can see it: not reporting it is right, and a spot reported on it is a guess."""
-        return self.truth is not None and int(self.params.get("visible_px", 1 << 30)) < (
-            HIDDEN_BELOW_PX)
+        """The beam is in the scene but not in the image: even an ideal matched filter would
+        see it at a signal-to-noise ratio below :data:`HIDDEN_BELOW_SNR`
+        (``params["visible_snr"]``), e.g. on tissue that a high exposure clips.  No
+        detector can see it: not reporting it is right, and a spot reported on it is a
+        guess."""
+        return self.truth is not None and float(self.params.get("visible_snr", math.inf)) < (
+            HIDDEN_BELOW_SNR)
 
 
 # ---------------------------------------------------------------------- background
@@ -498,19 +499,22 @@ def _format(frame01: np.ndarray, cond: Condition, scene: _Scene) -> np.ndarray:
     return raw
 
 
-def _visible_px(expected: np.ndarray, scene: _Scene, gain: float, window,
-                chan: int | None) -> int:
-    """Pixels of the spot's window in which the spot raises the noise-free, clipped signal
-    channel by more than 3 noise sigmas: 0 when the tissue around it is clipped as well
-    (then no detector can see it)."""
+def _visible_snr(expected: np.ndarray, scene: _Scene, gain: float, window,
+                 chan: int | None) -> float:
+    """Signal-to-noise ratio of the spot as the sensor shows it: ``sqrt(sum (d / sigma)^2)``
+    over its window, ``d`` the rise of the noise-free, clipped signal channel due to the
+    spot and ``sigma`` the pixel's noise (what an ideal matched filter, knowing the spot's
+    shape and place, would reach).  About 0 when the tissue around the spot is clipped as
+    well."""
     rows, cols = window
     with_spot = expected[rows, cols]
     without = scene.base[rows, cols] * np.float32(gain)
     if with_spot.ndim == 3:
         with_spot, without = with_spot[:, :, chan], without[:, :, chan]
     without = np.clip(without, 0.0, 1.0)
-    sigma = np.sqrt(without * scene.full_well + scene.read_e**2) / scene.full_well
-    return int(np.count_nonzero(np.clip(with_spot, 0.0, 1.0) - without > 3.0 * sigma))
+    rise = np.clip(with_spot, 0.0, 1.0) - without
+    variance = (without * scene.full_well + scene.read_e**2) / scene.full_well**2
+    return float(np.sqrt(np.sum(rise * rise / variance)))
 
 
 def _grey_weights(cond: Condition) -> np.ndarray | None:
@@ -633,7 +637,7 @@ def make_sequence(
         if beam is not None:
             params.update(kind=beam.kind, sigma_px=beam.sigma_major, radius_px=beam.radius,
                           blur_px=math.hypot(*beam.blur),
-                          visible_px=_visible_px(expected, scene, gain, window, chan))
+                          visible_snr=_visible_snr(expected, scene, gain, window, chan))
         frames.append(Frame(image, truth, condition, _white(cond.output), chan, scene.bayer,
                             bound, params))
     return frames

@@ -145,21 +145,21 @@ def test_ablations_keep_the_scene_and_remove_one_error_source() -> None:
 
 
 def test_hidden_spot_is_one_the_image_does_not_show() -> None:
-    """``Frame.hidden`` marks a beam on tissue that the exposure clips: the frame equals the
-    same frame without the beam wherever the tissue is not clipped by itself; a visible
-    spot lifts hundreds of pixels."""
+    """``Frame.hidden`` marks a beam on tissue that the exposure clips: the frame shows it
+    at a signal-to-noise ratio below 5 even to an ideal matched filter; a faint spot
+    (10 % above the tissue) is not hidden, a clear one far from it."""
     frames = [f for seed in (8, 9) for f in sf.make_sequence("exposure_change", seed, 10,
                                                              shape=_SHAPE)]
     hidden = [f for f in frames if f.hidden]
-    visible = [f for f in frames if not f.hidden]
-    assert hidden and visible
+    assert hidden and len(hidden) < len(frames)
     for frame in hidden:
-        assert frame.params["gain"] > 1.5 and frame.params["visible_px"] < sf.HIDDEN_BELOW_PX
+        assert frame.params["gain"] > 1.5 and frame.params["visible_snr"] < sf.HIDDEN_BELOW_SNR
         u, v = (round(c) for c in frame.truth)
-        core = frame.image[v - 1 : v + 2, u - 1 : u + 2]
         ring = frame.image[v - 12 : v + 13, u - 12 : u + 13]
-        assert core.min() == 255 and np.median(ring) == 255  # tissue clipped around it
-    assert min(f.params["visible_px"] for f in visible) > 20
+        assert np.median(ring) >= 250  # the tissue around it is clipped
+    faint = sf.make_sequence("low_contrast", 0, 10, shape=_SHAPE)
+    assert not any(f.hidden for f in faint)
+    assert min(f.params["visible_snr"] for f in faint) > 2 * sf.HIDDEN_BELOW_SNR
     assert not any(f.hidden for f in sf.make_sequence("gauss_sigma2-4", 0, 10, shape=_SHAPE))
     assert not sf.make_frame("no_spot", 0, shape=_SHAPE).hidden
 

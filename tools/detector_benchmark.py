@@ -9,7 +9,8 @@ and method: median, 99th percentile and max error (px) against the beam centre, 
 (a count), false spots (frames without a spot where one was reported), and the time per
 frame (ms).  ``hidden_spots`` counts frames whose spot is not in the image
 (``servo.spotframes.Frame.hidden``: on tissue a high exposure clips): they count as frames
-without a spot (not lost when missed, a false spot when one is reported).  Methods, all in the same run and on the same frames:
+without a spot (not lost when missed, a false spot when one is reported).  Methods, all in
+the same run and on the same frames:
 
 * ``ours``: :class:`servo.detect.SpotDetector` with ``max_size_px=10`` (the frames hold
   spots up to sigma 8 px; the default, 6, is cheaper on the full frame), full-frame
