@@ -30,15 +30,20 @@ Measurement (full resolution, in a small window around a candidate)
       a lopsided blob (a highlight or a ridge touching the spot, an instrument edge cutting
       it) is first reduced to its part that is point-symmetric about the spot's centre.  A
       ring (a defocused beam) whose hole encloses the expected centre is measured as the
-      disk it bounds, the hole at full weight.
+      disk it bounds, the hole at full weight.  A saturated plateau with a protrusion (a
+      saturated highlight merged with a saturated spot) is split by an opening: the
+      highlight and its flanks leave the blob, the rest is made point-symmetric about the
+      spot's disc (for the gates), the centre and shape come from a Gaussian fitted to the
+      unclipped flank that is left (``ln`` of the signal, a quadratic), and the confidence
+      drops with the part of the blob left out.
     * Weighted centroid and second moments (orientation, elongation); the equivalent Gaussian
       sigma and amplitude come from the weights of the lower and upper half of the ``lo..hi``
       band, which does not need the (unknown, when saturated) true amplitude.
     * Gates: contrast, SNR, isolated blob, size, elongation, compactness and point symmetry
-      (specular streaks, a spot merged with a highlight), a saturated plateau with a
-      protrusion (a saturated highlight merged with a saturated spot) and, for colour
-      images, the excess of the signal channel over the two others (white highlights;
-      pixels clipped in every channel are left out of a spot that does not clip them all).
+      (specular streaks, a spot merged with a highlight), a split plateau with nothing
+      round left and, for colour images, the excess of the signal channel over the two
+      others (white highlights; pixels clipped in every channel are left out of a spot that
+      does not clip them all).
     * A blob too spread for a spot (a speckled one, broken up by dark grains) is measured
       once more in the window smoothed over a grain.
     * The measurement is repeated once in a window centred on the estimate and sized from the
@@ -173,6 +178,20 @@ class DetectorConfig:
     # further (an ellipse fills pi / 4 = 0.785 of it at any orientation for a circle, less when
     # elongated and tilted).
     plateau_fill: float = 0.72
+    # Such a plateau is split by an opening with a disc of this fraction of its deepest
+    # pixel's depth (a streak is thinner, the spot's disc survives whole); the highlight's
+    # pixels and this many px around them leave the blob, which is then made point-symmetric
+    # about the disc's centre, then about the last centroid (at most symmetric_passes times).
+    plateau_open_frac: float = 0.7
+    highlight_margin_px: int = 2
+    symmetric_passes: int = 3
+    # A mirrored pair whose clipped weights differ by more than the larger of these (noise
+    # sigmas; fraction of the weight range) is left out: one of them is highlight.
+    pair_noise_sigmas: float = 5.0
+    pair_frac: float = 0.12
+    # Its centre then comes from a Gaussian fitted to its unclipped flank, if within this
+    # distance of the symmetric part's centroid (px).
+    flank_max_shift_px: float = 1.5
     # ---- colour
     # Early colour gate on the peak pixel alone, as a fraction of min_channel_excess (lenient:
     # a saturated spot core with crosstalk is less pure than the spot as a whole).
@@ -927,9 +946,31 @@ class SpotDetector:
                 blob |= hole
                 area += cv2.countNonZero(hole)
                 box = cv2.boundingRect(blob)
-        weighted = None if _touches(self.config, box, s.shape) else _clipped(s, blob, box, lo, hi)
-        asymmetry = math.inf if weighted is None else _skewness(weighted[3])
-        if asymmetry > self.config.symmetrize_above:
+        split = _split_plateau(self.config, window_raw, (px, py), (ccx, ccy))
+        kept_frac = 1.0  # of the blob, in the measurement: less is less sure
+        fit = None  # for a spot measured without a highlight: (centre, cov, amplitude)
+        if split is not None:
+            # A saturated highlight merged with the spot: measured without it.
+            disc, highlight = split
+            if disc is None:
+                return None, False  # nothing round left
+            whole = area
+            kept = _minus_highlight(self.config, blob, disc, highlight)
+            weighted, blob, area, box = _symmetric_about(self.config, s, kept, disc, lo, hi,
+                                                         noise)
+            if weighted is None:
+                return None, False
+            mass = weighted[3]["m00"]
+            if mass > 0.0:
+                fit = _flank_fit(self.config, s, window_raw, kept, lo, (
+                    box[0] + weighted[3]["m10"] / mass, box[1] + weighted[3]["m01"] / mass))
+            asymmetry = _skewness(weighted[3])
+            kept_frac = area / max(whole, 1)
+        else:
+            weighted = None if _touches(self.config, box, s.shape) else _clipped(
+                s, blob, box, lo, hi)
+            asymmetry = math.inf if weighted is None else _skewness(weighted[3])
+        if split is None and asymmetry > self.config.symmetrize_above:
             # Something touches the spot on one side (or runs off the window): keep the
             # point-symmetric part of the blob only.
             plateau = None
@@ -947,13 +988,18 @@ class SpotDetector:
         if weighted is None:
             return None, True  # not isolated, or the window is too small
         weights, s_blob, inside, m = weighted
-        if _plateau_protrudes(self.config, window_raw, (px, py), (ccx, ccy)):
-            return None, False
         mass = m["m00"]
         if mass <= 0.0:
             return None, False
-        sigma2 = _band_sigma2(weights, mass, lo, hi)
-        shape = _shape((m["mu20"] / mass, m["mu11"] / mass, m["mu02"] / mass), sigma2)
+        if fit is None:
+            sigma2 = _band_sigma2(weights, mass, lo, hi)
+            shape = _shape((m["mu20"] / mass, m["mu11"] / mass, m["mu02"] / mass), sigma2)
+            centre = (bx + m["m10"] / mass, by + m["m01"] / mass)
+            amplitude = None
+        else:  # the band's weights lack the flank pixels near the highlight: the fit's shape
+            centre, fitted_cov, amplitude = fit
+            sigma2 = math.sqrt(max(fitted_cov[0] * fitted_cov[2] - fitted_cov[1] ** 2, 0.0))
+            shape = _shape(fitted_cov, sigma2)
         if shape is None:
             return None, False
         cov, elongation = shape
@@ -972,13 +1018,15 @@ class SpotDetector:
             if excess < self.min_channel_excess:
                 return None, False
             purity = min(1.0, excess / (2.0 * self.min_channel_excess))
+        if amplitude is None:
+            amplitude = _band_amplitude(mass, sigma2, lo, hi)
         spot = Spot(
-            u=x0 + bx + m["m10"] / mass,
-            v=y0 + by + m["m01"] / mass,
+            u=x0 + centre[0],
+            v=y0 + centre[1],
             size_px=size,
-            confidence=self._confidence(peak, noise, elongation) * purity,
+            confidence=self._confidence(peak, noise, elongation) * purity * kept_frac,
             peak=peak,
-            amplitude=_band_amplitude(mass, sigma2, lo, hi),
+            amplitude=amplitude,
             area_px=float(area),
             cov_px2=cov,
             elongation=elongation,
@@ -1567,46 +1615,171 @@ def _symmetrized(cfg: DetectorConfig,
         tx, ty = m["m10"] / m["m00"], m["m01"] / m["m00"]
     else:  # a highlight attached to the spot: centre on the spot's disc
         _, (tx, ty), _ = _thick_part(cfg, core)
-    # Twice the centre, rounded: pixel i mirrors to (twice - i).
-    twice_x, twice_y = round(2.0 * (hx + tx)), round(2.0 * (hy + ty))
-    bx, by, bw, bh = cv2.boundingRect(blob)
-    r0, r1 = max(by, twice_y - (by + bh - 1)), min(by + bh - 1, twice_y - by)
-    c0, c1 = max(bx, twice_x - (bx + bw - 1)), min(bx + bw - 1, twice_x - bx)
-    symmetric = np.zeros_like(blob)
-    if r0 <= r1 and c0 <= c1:
-        part = blob[r0 : r1 + 1, c0 : c1 + 1]
-        symmetric[r0 : r1 + 1, c0 : c1 + 1] = part & part[::-1, ::-1]
+    symmetric = _mirrored(blob, hx + tx, hy + ty)
     return symmetric, cv2.countNonZero(symmetric), cv2.boundingRect(symmetric)
 
 
-def _plateau_protrudes(cfg: DetectorConfig, raw: np.ndarray, peak_xy: tuple[int, int],
-                       centre_xy: tuple[int, int]) -> bool:
-    """Whether the saturated plateau holding the peak (in the raw window) has a protrusion:
-    a saturated highlight merged with a saturated spot.
+def _split_plateau(cfg: DetectorConfig, raw: np.ndarray, peak_xy: tuple[int, int],
+                   centre_xy: tuple[int, int]) -> tuple[np.ndarray | None, np.ndarray] | None:
+    """Split a saturated plateau with a protrusion (a saturated highlight merged with a
+    saturated spot): ``(disc, highlight)`` masks (uint8, window-sized), ``disc`` None when
+    nothing round is left; None for a plateau without one (the common case).
 
     A clipped spot's plateau is an ellipse (its farthest pixel from its centroid is ~1-1.4
     equivalent radii away, more when ragged with speckle; a ring's plateau counts with its
     hole, and one that does not hold the window centre ``centre_xy`` is not judged: a broken
-    ring's); a streak joined to it reaches much further, and moves the spot's centre by up to
-    several pixels.  Such a spot is reported lost rather than biased.
+    ring's); a streak joined to it reaches much further, and moves a plain centroid by up to
+    several pixels.  An opening with a disc a little smaller than the plateau's thickest
+    part removes the streak (thinner) and leaves the spot's disc (the opening of a disc by a
+    smaller one is the disc itself).
     """
     px, py = peak_xy
     if raw.item(py, px) < cfg.clipped_level:
-        return False
+        return None
     rows, cols = raw.shape
     mask = np.zeros((rows + 2, cols + 2), np.uint8)
     plateau = (raw >= cfg.clipped_level).view(np.uint8)
     area, _, _, (_, _, width, height) = cv2.floodFill(plateau, mask, peak_xy, 0, 0, 0,
                                                      _MASK_FLAGS)
     if area < cfg.plateau_min_px or area >= cfg.plateau_fill * width * height:
-        return False  # small, or filling its box like an ellipse (pi / 4): the common case
+        return None  # small, or filling its box like an ellipse (pi / 4): the common case
     region, holes = _filled(mask[1:-1, 1:-1])  # a ring's plateau: the disk it bounds
     if not region.item(centre_xy[1], centre_xy[0]):
-        return False  # the plateau of a (broken) ring, around the centre, not on it
+        return None  # the plateau of a (broken) ring, around the centre, not on it
     area += holes
     ys, xs = np.nonzero(region)
     farthest = float(np.sqrt(((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2).max()))
-    return math.sqrt(area / math.pi) < cfg.plateau_roundness * farthest
+    if math.sqrt(area / math.pi) >= cfg.plateau_roundness * farthest:
+        return None
+    padded = cv2.copyMakeBorder(region, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    depth = cv2.distanceTransform(padded, cv2.DIST_L2, 3)[1:-1, 1:-1]
+    _, deepest, _, deepest_xy = cv2.minMaxLoc(depth)
+    radius = int(cfg.plateau_open_frac * deepest)
+    if radius < 1:
+        return None, region
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    opened = cv2.morphologyEx(region, cv2.MORPH_OPEN, kernel)
+    disc = np.zeros((rows + 2, cols + 2), np.uint8)  # the part holding the deepest pixel
+    cv2.floodFill(opened, disc, deepest_xy, 0, 0, 0, _MASK_FLAGS)
+    disc = disc[1:-1, 1:-1]
+    highlight = region - disc
+    count = cv2.countNonZero(disc)
+    _, _, w, h = cv2.boundingRect(disc)
+    if count < cfg.plateau_min_px or count < cfg.plateau_fill * w * h:
+        return None, highlight  # what is left is not an ellipse either
+    return disc, highlight
+
+
+def _minus_highlight(cfg: DetectorConfig, blob: np.ndarray, disc: np.ndarray,
+                     highlight: np.ndarray) -> np.ndarray:
+    """The blob without a merged highlight (:func:`_split_plateau`) and
+    ``cfg.highlight_margin_px`` around it (its unclipped flanks), the spot's disc kept."""
+    size = 2 * cfg.highlight_margin_px + 1
+    near = cv2.dilate(highlight, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+    kept = blob.copy()
+    kept[(near > disc).view(bool)] = 0
+    return kept
+
+
+def _symmetric_about(
+    cfg: DetectorConfig, s: np.ndarray, kept: np.ndarray, disc: np.ndarray,
+    lo: float, hi: float, noise: float,
+) -> tuple[tuple | None, np.ndarray, int, tuple[int, int, int, int]]:
+    """Weights of what is left of a spot merged with a highlight (:func:`_minus_highlight`),
+    made point-symmetric: ``(weighted or None, blob, area, box)``, ``weighted`` as from
+    :func:`_clipped`.
+
+    A pixel is kept where its mirror image about the spot's disc's centre is kept too and
+    weighs about the same (the unclipped part of a highlight over the spot's flank weighs
+    more than its mirror image), then about that centroid, until it moves by less than
+    0.01 px or ``cfg.symmetric_passes`` times.  None when nothing is left or the symmetric
+    part touches the window border.  The half-pixel grid of the mirror and the flat top
+    of a clipped spot leave its centroid up to a few tenths of a pixel off: the centre
+    itself comes from :func:`_flank_fit` where it can.
+    """
+    m = cv2.moments(disc, True)
+    cx, cy = m["m10"] / m["m00"], m["m01"] / m["m00"]
+    limit = max(cfg.pair_noise_sigmas * noise, cfg.pair_frac * (hi - lo))
+    clipped = np.clip(s, lo, hi)
+    weighted, sym, area, box = None, kept, 0, (0, 0, 0, 0)
+    for _ in range(max(1, cfg.symmetric_passes)):
+        sym = _mirrored(kept, cx, cy, clipped, limit)
+        area = cv2.countNonZero(sym)
+        if area == 0:
+            return None, sym, 0, (0, 0, 0, 0)
+        box = cv2.boundingRect(sym)
+        if _touches(cfg, box, s.shape):
+            return None, sym, area, box
+        weighted = _clipped(s, sym, box, lo, hi)
+        mass = weighted[3]["m00"]
+        if mass <= 0.0:
+            return None, sym, area, box
+        nx = box[0] + weighted[3]["m10"] / mass
+        ny = box[1] + weighted[3]["m01"] / mass
+        if abs(nx - cx) < 0.01 and abs(ny - cy) < 0.01:
+            break
+        cx, cy = nx, ny
+    return weighted, sym, area, box
+
+
+def _flank_fit(
+    cfg: DetectorConfig, s: np.ndarray, raw: np.ndarray, kept: np.ndarray, lo: float,
+    near_xy: tuple[float, float],
+) -> tuple[tuple[float, float], tuple[float, float, float], float] | None:
+    """A Gaussian fitted to the unclipped flank of a saturated spot (the pixels of ``kept``
+    above ``lo`` and below the clipping level): ``(centre, cov, amplitude)`` (window px,
+    px^2 as ``(c_uu, c_uv, c_vv)``, grey levels), or None.
+
+    ``ln s`` is a quadratic in (x, y) for an elliptical Gaussian (Caruana's method): a linear
+    least-squares fit, weighted by ``s`` (the log's noise is ``noise / s``), whose maximum
+    is the centre and whose Hessian is ``-cov^-1``.  It needs no symmetric data, so the part
+    of the flank a highlight covered simply is not there.  None when the fit is not a peak
+    or its centre is more than ``cfg.flank_max_shift_px`` from ``near_xy`` (the symmetric
+    part's centroid).
+    """
+    flank = (kept.view(bool) & (s > lo) & (raw < cfg.clipped_level))
+    ys, xs = np.nonzero(flank)
+    if xs.size < 12:
+        return None
+    values = s[ys, xs].astype(np.float64)
+    x = xs - near_xy[0]
+    y = ys - near_xy[1]
+    design = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1) * values[:, None]
+    try:
+        coef = np.linalg.lstsq(design, np.log(values) * values, rcond=None)[0]
+    except np.linalg.LinAlgError:
+        return None
+    a, b, c, d, e, f = (float(k) for k in coef)
+    det = 4.0 * d * f - e * e
+    if not (d < 0.0 and f < 0.0 and det > 0.0):
+        return None  # not a peak
+    # Gradient zero: [2d e; e 2f] (dx, dy) = -(b, c); cov = -hessian^-1.
+    dx = (-b * 2.0 * f + c * e) / det
+    dy = (-c * 2.0 * d + b * e) / det
+    if math.hypot(dx, dy) > cfg.flank_max_shift_px:
+        return None
+    cov = (-2.0 * f / det, e / det, -2.0 * d / det)
+    log_peak = a + b * dx + c * dy + d * dx * dx + e * dx * dy + f * dy * dy
+    return (near_xy[0] + dx, near_xy[1] + dy), cov, math.exp(min(log_peak, 50.0))
+
+
+def _mirrored(blob: np.ndarray, cx: float, cy: float, weights: np.ndarray | None = None,
+              limit: float = 0.0) -> np.ndarray:
+    """The pixels of ``blob`` whose mirror image about (cx, cy), rounded to the nearest half
+    pixel, is in it as well (and, given ``weights``, differs from it by at most ``limit``)."""
+    twice_x, twice_y = round(2.0 * cx), round(2.0 * cy)
+    bx, by, bw, bh = cv2.boundingRect(blob)
+    r0, r1 = max(by, twice_y - (by + bh - 1)), min(by + bh - 1, twice_y - by)
+    c0, c1 = max(bx, twice_x - (bx + bw - 1)), min(bx + bw - 1, twice_x - bx)
+    symmetric = np.zeros_like(blob)
+    if r0 <= r1 and c0 <= c1:
+        part = blob[r0 : r1 + 1, c0 : c1 + 1]
+        pairs = part & part[::-1, ::-1]
+        if weights is not None:
+            w = weights[r0 : r1 + 1, c0 : c1 + 1]
+            pairs &= (np.abs(w - w[::-1, ::-1]) <= limit).view(np.uint8)
+        symmetric[r0 : r1 + 1, c0 : c1 + 1] = pairs
+    return symmetric
 
 
 def _inner_peak(cfg: DetectorConfig, s: np.ndarray) -> tuple[float, int, int]:

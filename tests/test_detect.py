@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -475,3 +476,35 @@ def test_spot_next_to_an_instrument_is_measured() -> None:
             assert math.hypot(found.u - spot.u, found.v - spot.v) < 0.3, (u, mono)
             tracked = detector.detect_roi(frame, u + 1.0, 300.5)
             assert tracked is not None and abs(tracked.u - found.u) < 0.05
+
+
+def test_saturated_spot_merged_with_a_saturated_streak_is_measured() -> None:
+    """A clipped streak touching a clipped spot merges with its plateau; the spot is measured
+    without it (not lost, not pulled towards it), less confidently than alone."""
+    rng = np.random.default_rng(23)
+    scene = sp.make_scene(rng, black=False)
+    detector = SpotDetector()
+    errors = []
+    for k, angle in enumerate(np.linspace(0.0, 2.0 * math.pi, 8, endpoint=False)):
+        u, v = 300.3 + 7 * k, 240.6 - 3 * k
+        clean = sp._clean(scene, True).copy()
+        sp.add_spot(clean, sp.SpotSpec(u, v, 3.0, 3.0, 0.0, 500.0))  # plateau radius ~5 px
+        streak = np.zeros_like(clean)
+        # 24 px long, 2.4 px wide, pointing away from the spot, its end inside the plateau.
+        end_u, end_v = u + 15.5 * math.cos(angle), v + 15.5 * math.sin(angle)
+        cv2.ellipse(streak, (round(end_u * 16), round(end_v * 16)), (12 * 16, round(1.2 * 16)),
+                    math.degrees(angle), 0, 360, 400.0, -1, cv2.LINE_AA, 4)
+        streak = cv2.GaussianBlur(streak, (0, 0), 0.6)
+
+        def sensed(img: np.ndarray) -> np.ndarray:
+            noise = scene.noise_sigma * rng.standard_normal(img.shape, dtype=np.float32)
+            return sp._quantise(img + noise)
+
+        merged = sensed(clean + streak)
+        _, labels = cv2.connectedComponents((merged >= 250).astype(np.uint8))
+        assert labels[round(v), round(u)] == labels[round(end_v), round(end_u)]  # one plateau
+        found = detector.detect_full(merged)
+        assert found is not None, math.degrees(angle)
+        errors.append(math.hypot(found.u - u, found.v - v))
+        assert found.confidence < detector.detect_full(sensed(clean)).confidence
+    assert max(errors) < 0.2 and float(np.median(errors)) < 0.1, errors
