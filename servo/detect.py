@@ -970,11 +970,14 @@ class SpotDetector:
             weighted = None if _touches(self.config, box, s.shape) else _clipped(
                 s, blob, box, lo, hi)
             asymmetry = math.inf if weighted is None else _skewness(weighted[3])
+        lit = None
+        if split is None and float(window_raw.min()) < self.config.instrument_frac * level:
+            lit = _lit_part(self.config, window_raw, blob, level)  # an instrument in the window
         if split is None and asymmetry > self.config.symmetrize_above:
             # Something touches the spot on one side (or runs off the window): keep the
             # point-symmetric part of the blob only.
             plateau = None
-            if float(window_raw.min()) < self.config.instrument_frac * level:
+            if lit is not None:
                 # Cut by an instrument: centred on the plateau if saturated.
                 plateau = (window_raw >= self.config.clipped_level).view(np.uint8)
             blob, area, box = _symmetrized(self.config, s, blob, (px, py), peak, plateau)
@@ -983,6 +986,12 @@ class SpotDetector:
             touches = _touches(self.config, box, s.shape)
             weighted = None if touches else _clipped(s, blob, box, lo, hi)
             asymmetry = math.inf if weighted is None else _skewness(weighted[3])
+        if weighted is not None and lit is not None and weighted[3]["m00"] > 0.0:
+            # The centre and shape from the part the instrument leaves visible (its pixels on
+            # the instrument are dimmed: a centroid would lean away from it).
+            mw = weighted[3]
+            fit = _flank_fit(self.config, s, window_raw, lit, lo, (
+                box[0] + mw["m10"] / mw["m00"], box[1] + mw["m01"] / mw["m00"]))
         bx, by, bw, bh = box
         blobs.append((x0 + bx, y0 + by, blob[by : by + bh, bx : bx + bw]))
         if weighted is None:
@@ -1720,6 +1729,18 @@ def _symmetric_about(
             break
         cx, cy = nx, ny
     return weighted, sym, area, box
+
+
+def _lit_part(cfg: DetectorConfig, raw: np.ndarray, blob: np.ndarray,
+              level: float) -> np.ndarray:
+    """The blob's pixels off an instrument (not below ``cfg.instrument_frac`` of the tissue
+    ``level``), ``cfg.highlight_margin_px`` clear of its blurred edge."""
+    dark = (raw < cfg.instrument_frac * level).view(np.uint8)
+    size = 2 * cfg.highlight_margin_px + 1
+    dark = cv2.dilate(dark, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+    lit = blob.copy()
+    lit[dark.view(bool)] = 0
+    return lit
 
 
 def _flank_fit(

@@ -508,3 +508,24 @@ def test_saturated_spot_merged_with_a_saturated_streak_is_measured() -> None:
         errors.append(math.hypot(found.u - u, found.v - v))
         assert found.confidence < detector.detect_full(sensed(clean)).confidence
     assert max(errors) < 0.2 and float(np.median(errors)) < 0.1, errors
+
+
+def test_spot_partly_on_an_instrument_is_not_pulled_off_it() -> None:
+    """An instrument over the flank of a spot dims the pixels it covers; the spot's centre
+    comes from the part left visible, not from a centroid leaning away from the edge."""
+    rng = np.random.default_rng(31)
+    scene = sp.make_scene(rng, black=False)
+    detector = SpotDetector()
+    errors = []
+    for k, (amplitude, gap_sigmas) in enumerate(
+            [(a, g) for a in (90.0, 400.0) for g in (1.3, 1.6, 2.0)]):
+        u, v = 250.4 + 20 * k, 200.7 + 9 * k
+        edge = round(u + gap_sigmas * 3.0)  # the instrument from this column on
+        clean = sp._clean(scene, True).copy()
+        sp.add_spot(clean, sp.SpotSpec(u, v, 3.0, 3.0, 0.0, amplitude))
+        clean[:, edge:] *= 0.15
+        noise = scene.noise_sigma * rng.standard_normal(clean.shape, dtype=np.float32)
+        found = detector.detect_full(sp._quantise(clean + noise))
+        assert found is not None, (amplitude, gap_sigmas)
+        errors.append(math.hypot(found.u - u, found.v - v))
+    assert max(errors) < 0.15, errors
