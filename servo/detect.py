@@ -35,7 +35,9 @@ Measurement (full resolution, in a small window around a candidate)
       highlight and its flanks leave the blob, the rest is made point-symmetric about the
       spot's disc (for the gates), the centre and shape come from a Gaussian fitted to the
       unclipped flank that is left (``ln`` of the signal, a quadratic), and the confidence
-      drops with the part of the blob left out.
+      drops with the part of the blob left out.  A spot next to an instrument is measured
+      the same way, from a Gaussian fitted to the part the instrument leaves visible (the
+      pixels it dims would pull a centroid away from its edge).
     * Weighted centroid and second moments (orientation, elongation); the equivalent Gaussian
       sigma and amplitude come from the weights of the lower and upper half of the ``lo..hi``
       band, which does not need the (unknown, when saturated) true amplitude.
