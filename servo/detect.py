@@ -1007,7 +1007,7 @@ class SpotDetector:
             shape = _shape((m["mu20"] / mass, m["mu11"] / mass, m["mu02"] / mass), sigma2)
             centre = (bx + m["m10"] / mass, by + m["m01"] / mass)
             amplitude = None
-        else:  # the band's weights lack the pixels left out (highlight, instrument): the fit's
+        else:  # the band lacks the pixels left out (highlight, instrument): the fit's shape
             centre, fitted_cov, amplitude = fit
             sigma2 = math.sqrt(max(fitted_cov[0] * fitted_cov[2] - fitted_cov[1] ** 2, 0.0))
             shape = _shape(fitted_cov, sigma2)
