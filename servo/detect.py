@@ -1670,6 +1670,8 @@ def _split_plateau(cfg: DetectorConfig, raw: np.ndarray, peak_xy: tuple[int, int
         return None, region
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
     opened = cv2.morphologyEx(region, cv2.MORPH_OPEN, kernel)
+    if not opened.item(deepest_xy[1], deepest_xy[0]):
+        return None, region  # (the 3x3 distance is approximate) nothing round to keep
     disc = np.zeros((rows + 2, cols + 2), np.uint8)  # the part holding the deepest pixel
     cv2.floodFill(opened, disc, deepest_xy, 0, 0, 0, _MASK_FLAGS)
     disc = disc[1:-1, 1:-1]
