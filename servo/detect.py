@@ -791,7 +791,7 @@ class SpotDetector:
         filled = None
         if not _compact(self.config, region, core_area):
             filled, holes = _filled(region)
-            if holes < self.config.ring_hole_frac * (holes + core_area) or not _compact(
+            if not _ring_sized(self.config, holes, core_area) or not _compact(
                     self.config, filled, holes + core_area):
                 filled = None
         if filled is not None:
@@ -950,36 +950,34 @@ class SpotDetector:
                 box = cv2.boundingRect(blob)
         split = _split_plateau(self.config, window_raw, (px, py), (ccx, ccy))
         kept_frac = 1.0  # of the blob, in the measurement: less is less sure
-        fit = None  # for a spot measured without a highlight: (centre, cov, amplitude)
+        visible = None  # the blob without a merged highlight or an instrument's part of it
         if split is not None:
             # A saturated highlight merged with the spot: measured without it.
             disc, highlight = split
             if disc is None:
                 return None, False  # nothing round left
             whole = area
-            kept = _minus_highlight(self.config, blob, disc, highlight)
-            weighted, blob, area, box = _symmetric_about(self.config, s, kept, disc, lo, hi,
+            visible = _blob_without(self.config, blob, highlight, keep=disc)
+            weighted, blob, area, box = _symmetric_about(self.config, s, visible, disc, lo, hi,
                                                          noise)
             if weighted is None:
                 return None, False
-            mass = weighted[3]["m00"]
-            if mass > 0.0:
-                fit = _flank_fit(self.config, s, window_raw, kept, lo, (
-                    box[0] + weighted[3]["m10"] / mass, box[1] + weighted[3]["m01"] / mass))
             asymmetry = _skewness(weighted[3])
             kept_frac = area / max(whole, 1)
         else:
             weighted = None if _touches(self.config, box, s.shape) else _clipped(
                 s, blob, box, lo, hi)
             asymmetry = math.inf if weighted is None else _skewness(weighted[3])
-        lit = None
-        if split is None and float(window_raw.min()) < self.config.instrument_frac * level:
-            lit = _lit_part(self.config, window_raw, blob, level)  # an instrument in the window
+        instrument = split is None and (
+            float(window_raw.min()) < self.config.instrument_frac * level)
+        if instrument:  # its pixels dim the spot's part on it: out of the fit below
+            dark = (window_raw < self.config.instrument_frac * level).view(np.uint8)
+            visible = _blob_without(self.config, blob, dark)
         if split is None and asymmetry > self.config.symmetrize_above:
             # Something touches the spot on one side (or runs off the window): keep the
             # point-symmetric part of the blob only.
             plateau = None
-            if lit is not None:
+            if instrument:
                 # Cut by an instrument: centred on the plateau if saturated.
                 plateau = (window_raw >= self.config.clipped_level).view(np.uint8)
             blob, area, box = _symmetrized(self.config, s, blob, (px, py), peak, plateau)
@@ -988,11 +986,12 @@ class SpotDetector:
             touches = _touches(self.config, box, s.shape)
             weighted = None if touches else _clipped(s, blob, box, lo, hi)
             asymmetry = math.inf if weighted is None else _skewness(weighted[3])
-        if weighted is not None and lit is not None and weighted[3]["m00"] > 0.0:
-            # The centre and shape from the part the instrument leaves visible (its pixels on
-            # the instrument are dimmed: a centroid would lean away from it).
+        fit = None  # (centre, cov, amplitude) from the visible part, where a part is not
+        if visible is not None and weighted is not None and weighted[3]["m00"] > 0.0:
+            # The centre and shape from the part left visible: the weights lack the rest,
+            # and around an instrument the dimmed pixels would pull a centroid off its edge.
             mw = weighted[3]
-            fit = _flank_fit(self.config, s, window_raw, lit, lo, (
+            fit = _flank_fit(self.config, s, window_raw, visible, lo, (
                 box[0] + mw["m10"] / mw["m00"], box[1] + mw["m01"] / mw["m00"]))
         bx, by, bw, bh = box
         blobs.append((x0 + bx, y0 + by, blob[by : by + bh, bx : bx + bw]))
@@ -1570,10 +1569,16 @@ def _ring_hole(cfg: DetectorConfig, blob: np.ndarray, x: int, y: int) -> np.ndar
     filled, holes = _filled(blob)
     if holes == 0 or not filled.item(y, x) or blob.item(y, x):
         return None
-    if holes < cfg.ring_hole_frac * (holes + cv2.countNonZero(blob)):
+    if not _ring_sized(cfg, holes, cv2.countNonZero(blob)):
         return None
     filled -= blob
     return filled
+
+
+def _ring_sized(cfg: DetectorConfig, holes: int, area: int) -> bool:
+    """Whether ``holes`` hole pixels in a region of ``area`` pixels make it a ring (at least
+    ``cfg.ring_hole_frac`` of the disk it bounds; a dark speckle grain is no hole)."""
+    return holes >= cfg.ring_hole_frac * (holes + area)
 
 
 def _touches(cfg: DetectorConfig, box: tuple[int, int, int, int], shape: tuple[int, int]) -> bool:
@@ -1683,22 +1688,25 @@ def _split_plateau(cfg: DetectorConfig, raw: np.ndarray, peak_xy: tuple[int, int
     return disc, highlight
 
 
-def _minus_highlight(cfg: DetectorConfig, blob: np.ndarray, disc: np.ndarray,
-                     highlight: np.ndarray) -> np.ndarray:
-    """The blob without a merged highlight (:func:`_split_plateau`) and
-    ``cfg.highlight_margin_px`` around it (its unclipped flanks), the spot's disc kept."""
+def _blob_without(cfg: DetectorConfig, blob: np.ndarray, mask: np.ndarray,
+                  keep: np.ndarray | None = None) -> np.ndarray:
+    """The blob without ``mask`` and ``cfg.highlight_margin_px`` around it (a merged
+    highlight's unclipped flanks, an instrument's blurred edge), ``keep`` kept whole (the
+    spot's disc, when the mask is a highlight split off it by :func:`_split_plateau`)."""
     size = 2 * cfg.highlight_margin_px + 1
-    near = cv2.dilate(highlight, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
-    kept = blob.copy()
-    kept[(near > disc).view(bool)] = 0
-    return kept
+    near = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+    if keep is not None:
+        near = (near > keep).view(np.uint8)
+    out = blob.copy()
+    out[near.view(bool)] = 0
+    return out
 
 
 def _symmetric_about(
     cfg: DetectorConfig, s: np.ndarray, kept: np.ndarray, disc: np.ndarray,
     lo: float, hi: float, noise: float,
 ) -> tuple[tuple | None, np.ndarray, int, tuple[int, int, int, int]]:
-    """Weights of what is left of a spot merged with a highlight (:func:`_minus_highlight`),
+    """Weights of what is left of a spot merged with a highlight (:func:`_blob_without`),
     made point-symmetric: ``(weighted or None, blob, area, box)``, ``weighted`` as from
     :func:`_clipped`.
 
@@ -1735,30 +1743,18 @@ def _symmetric_about(
     return weighted, sym, area, box
 
 
-def _lit_part(cfg: DetectorConfig, raw: np.ndarray, blob: np.ndarray,
-              level: float) -> np.ndarray:
-    """The blob's pixels off an instrument (not below ``cfg.instrument_frac`` of the tissue
-    ``level``), ``cfg.highlight_margin_px`` clear of its blurred edge."""
-    dark = (raw < cfg.instrument_frac * level).view(np.uint8)
-    size = 2 * cfg.highlight_margin_px + 1
-    dark = cv2.dilate(dark, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
-    lit = blob.copy()
-    lit[dark.view(bool)] = 0
-    return lit
-
-
 def _flank_fit(
     cfg: DetectorConfig, s: np.ndarray, raw: np.ndarray, kept: np.ndarray, lo: float,
     near_xy: tuple[float, float],
 ) -> tuple[tuple[float, float], tuple[float, float, float], float] | None:
-    """A Gaussian fitted to the unclipped flank of a saturated spot (the pixels of ``kept``
-    above ``lo`` and below the clipping level): ``(centre, cov, amplitude)`` (window px,
-    px^2 as ``(c_uu, c_uv, c_vv)``, grey levels), or None.
+    """A Gaussian fitted to the unclipped part of a spot (the pixels of ``kept`` above ``lo``
+    and below the clipping level: the flank of a saturated spot): ``(centre, cov,
+    amplitude)`` (window px, px^2 as ``(c_uu, c_uv, c_vv)``, grey levels), or None.
 
     ``ln s`` is a quadratic in (x, y) for an elliptical Gaussian (Caruana's method): a linear
     least-squares fit, weighted by ``s`` (the log's noise is ``noise / s``), whose maximum
     is the centre and whose Hessian is ``-cov^-1``.  It needs no symmetric data, so the part
-    of the flank a highlight covered simply is not there.  None when the fit is not a peak
+    a highlight or an instrument covered simply is not there.  None when the fit is not a peak
     or its centre is more than ``cfg.flank_max_shift_px`` from ``near_xy`` (the symmetric
     part's centroid).
     """
