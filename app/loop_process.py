@@ -24,12 +24,18 @@ Scheduling
     The child raises its priority before it starts any thread, so that every thread of the
     loop's process inherits it: ``SCHED_FIFO`` (priority 10 by default) where the OS
     permits (root, or ``CAP_SYS_NICE``, or an ``rtprio`` limit), else ``nice -10``, else
-    none; what was obtained is in ``GET /api/state`` as ``loop_process.priority``. Linux
-    throttles real-time threads to 95 % of the CPU, so a runaway loop cannot lock the
-    machine. Start-up objects are frozen out of the garbage collector's scans
-    (``gc.freeze``) and full collections are made rare (:data:`GC_FULL_EVERY`): with one
-    core busy, p99 step interval 3.8 ms and max 22.7 ms, against 4.5 and 30.3 ms with
-    CPython's default (``tools.loop_benchmark --busy 1 --loop-process``, 15 s).
+    none; what was obtained is in ``GET /api/state`` as ``loop_process.priority``. The
+    loop thread itself then goes one priority higher: at equal priority a ``SCHED_FIFO``
+    thread is never preempted by another, and the JPEG encoder and the simulated cameras'
+    renderer can keep both cores for milliseconds. Linux throttles real-time threads to
+    95 % of the CPU, so a runaway loop cannot lock the machine. Start-up objects are
+    frozen out of the garbage collector's scans (``gc.freeze``) and full collections are
+    made rare (:data:`GC_FULL_EVERY`): with one core busy, p99 step interval 3.8 ms and
+    max 22.7 ms, against 4.5 and 30.3 ms with CPython's default (``tools.loop_benchmark
+    --busy 1 --loop-process``, 15 s). A thread waiting for the GIL gets it after at most
+    :data:`SWITCH_INTERVAL_S` (CPython's 5 ms default is more than a period), and the
+    telemetry history is streamed to the web process rather than pickled whole on every
+    request (:func:`_serve`).
 
 Liveness and the laser watchdog
     After every step the child writes the time (``CLOCK_MONOTONIC``, shared by processes)
@@ -51,19 +57,25 @@ Liveness and the laser watchdog
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import gc
 import itertools
 import logging
 import multiprocessing as mp
 import multiprocessing.connection
+import operator
 import os
 import pickle
 import signal
+import sys
 import threading
 import time
+from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any
+
+from servo.loop import Telemetry
 
 from .runtime import CommandError, ConsoleOptions
 
@@ -76,7 +88,7 @@ _METHODS = frozenset({
     "add_zone", "arm", "audit", "calibration_health", "camera_health", "clear", "clear_dose",
     "config", "configure", "delete_zone", "disarm", "dose_map", "dose_overlay_png",
     "dose_summary", "emergency_stop", "flush_recording", "heartbeat", "heartbeat_summary",
-    "history", "last_telemetry", "latest_frames", "latest_jpeg", "live_status", "recover",
+    "last_telemetry", "latest_frames", "latest_jpeg", "live_status", "recover",
     "release_presence", "reset", "safety_json", "set_dose", "set_path", "set_pattern",
     "set_target", "set_targets", "start_servo", "state", "stop_servo", "undo", "wait_jpeg",
     "warnings", "zones",
@@ -87,6 +99,12 @@ _FAULT = "loop_process"
 GC_FULL_EVERY = 1000  # gen-1 collections per full one (CPython's default: 10)
 HANG_S = 1.0  # no step for this long: hung (a long step is the loop's own loop_overrun)
 _SHARED = ("step_monotonic_s", "emitting", "steps")
+RECORDS_EVERY_S = 0.02  # the telemetry records go to the web process at least this often
+# The longest a thread of the loop process holds the GIL while another one waits for it
+# (CPython's default is 5 ms, more than a 2 ms period).
+SWITCH_INTERVAL_S = 0.0005
+_TEL_FIELDS = tuple(f.name for f in dataclasses.fields(Telemetry))
+_tel_values = operator.attrgetter(*_TEL_FIELDS)
 PR_SET_PDEATHSIG = 1
 
 
@@ -135,6 +153,23 @@ def raise_priority(fifo_priority: int = 10) -> str:
     return f"normal ({'; '.join(why)})"
 
 
+def _raise_loop_thread(console, fifo_priority: int) -> str | None:
+    """Put the console's loop thread one real-time priority above the process's other
+    threads (which inherited ``SCHED_FIFO`` from the main thread): at equal priority a
+    ``SCHED_FIFO`` thread is never preempted by another, so the JPEG encoder and the
+    frame renderer, busy on both cores, held the waking loop thread off for milliseconds.
+    Returns what the process's threads got, or None when it failed."""
+    loop = next((t for t in console._threads if t.name == "servo-loop"), None)
+    if loop is None or loop.native_id is None:
+        return None
+    try:
+        os.sched_setscheduler(loop.native_id, os.SCHED_FIFO, os.sched_param(fifo_priority))
+    except OSError as exc:
+        log.warning("the loop thread stays at the process's priority: %s", exc)
+        return None
+    return f"SCHED_FIFO {fifo_priority} (loop thread), {fifo_priority - 1} (others)"
+
+
 def _die_with_parent() -> None:
     """Ask Linux to send SIGTERM to this process when its parent dies (best effort)."""
     try:
@@ -180,6 +215,9 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
         shared[0] = time.monotonic()
 
     console.step_hook = publish
+    records: deque[Telemetry] = deque()  # made by the loop thread, not yet sent
+    console.record_hook = records.append
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         console.start()
     except Exception as exc:  # noqa: BLE001
@@ -187,6 +225,8 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
         console.stop()
         return
     publish()
+    if priority.startswith("SCHED_FIFO"):
+        priority = _raise_loop_thread(console, spec.fifo_priority + 1) or priority
     # Garbage collection under control: what start-up made leaves the collector's scans,
     # and full collections (15-29 ms pauses of this process, measured) come 100 times
     # less often; the young generations are collected as usual (about 1 ms).
@@ -197,7 +237,7 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
         "size_px": console.size_px, "safety": console.safety, "rig": console.opened.rig,
         "bench_name": console.bench.name, "priority": priority, "pid": os.getpid()}))
     try:
-        _serve(conn, console)
+        _serve(conn, console, records)
     finally:
         console.stop()
         try:
@@ -206,9 +246,34 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
             pass
 
 
-def _serve(conn, console) -> None:
+def _serve(conn, console, records: deque) -> None:
+    """Answer the web side's calls, and stream the telemetry records to it.
+
+    The web process keeps its own copy of the recent records (``history``): pickling the
+    whole history for each ``GET /api/telemetry`` here took 45-80 ms, in Python code that
+    handed the GIL to the loop thread only every switch interval. Records go in small
+    batches instead, every :data:`RECORDS_EVERY_S` and before every answer, so that a
+    caller that reads the history once its command returned finds the record of the step
+    that applied it (the pipe keeps the order).
+    """
     send_lock = threading.Lock()
     pool = ThreadPoolExecutor(max_workers=8, thread_name_prefix="rpc")
+    stop = threading.Event()
+
+    def send_records() -> None:  # with send_lock held
+        batch = []
+        while records:
+            batch.append(_tel_values(records.popleft()))
+        if batch:
+            conn.send_bytes(pickle.dumps(("records", batch), pickle.HIGHEST_PROTOCOL))
+
+    def pump() -> None:
+        while not stop.wait(RECORDS_EVERY_S):
+            with send_lock:
+                try:
+                    send_records()
+                except (OSError, ValueError):
+                    return  # the parent is gone
 
     def reply(call_id: int, ok: bool, value: Any) -> None:
         try:
@@ -218,6 +283,7 @@ def _serve(conn, console) -> None:
                                     RuntimeError(f"unpicklable answer: {exc}")))
         with send_lock:
             try:
+                send_records()
                 conn.send_bytes(payload)
             except (OSError, ValueError):
                 pass  # the parent is gone: the receive side ends
@@ -229,6 +295,7 @@ def _serve(conn, console) -> None:
         except BaseException as exc:  # noqa: BLE001 - every failure goes back to the caller
             reply(call_id, False, _portable(exc))
 
+    threading.Thread(target=pump, name="records", daemon=True).start()
     try:
         while True:
             try:
@@ -246,6 +313,7 @@ def _serve(conn, console) -> None:
             else:
                 pool.submit(run, call_id, name, args, kwargs)
     finally:
+        stop.set()
         pool.shutdown(wait=False, cancel_futures=True)
 
 
@@ -286,6 +354,11 @@ class RemoteConsole:
         self.pid: int | None = None
         self.watchdog_s = watchdog_s
         self.max_step_gap_s = 0.0  # the longest time without a step the watcher saw
+        # The recent records, streamed by the child (see _serve): the same window as the
+        # child's own history.
+        self._history: deque[Telemetry] = deque(
+            maxlen=int(spec.options.history_s / spec.options.period_s))
+        self._history_lock = threading.Lock()
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> RemoteConsole:
@@ -374,6 +447,11 @@ class RemoteConsole:
                 log.exception("an answer of the loop process could not be read")
                 continue
             if msg[0] == "stopped":
+                continue
+            if msg[0] == "records":
+                recs = [Telemetry(*values) for values in msg[1]]
+                with self._history_lock:
+                    self._history.extend(recs)
                 continue
             _, call_id, ok, value = msg
             with self._lock:
@@ -488,7 +566,16 @@ class RemoteConsole:
                        faults=list(out.get("faults") or []) + [self._fault_json()])
         return out
 
-    def last_telemetry(self):
+    def history(self, since_s: float | None = None) -> list[Telemetry]:
+        """The recent records (the child's ``history``, from the web process's copy)."""
+        with self._history_lock:
+            if since_s is None:
+                return list(self._history)
+            return [t for t in self._history if t.t_s > since_s]
+
+    def last_telemetry(self) -> Telemetry | None:
+        # Asked of the child (one record: fast to pickle), so that it is the record of the
+        # last step, not of the last batch streamed.
         tel = self._read_or_last("last_telemetry")
         if self._dead is not None and tel is not None:
             tel = replace(tel, laser="standby", faults=tuple(tel.faults) + (_FAULT,))

@@ -203,6 +203,9 @@ class Console:
         # Called by the loop thread after every step (app.loop_process: the liveness word
         # and the laser watchdog the web process reads).
         self.step_hook: Callable[[], None] | None = None
+        # Called by the loop thread with each record once it is in the history, before the
+        # step's commands are answered (app.loop_process streams the records with it).
+        self.record_hook: Callable[[Telemetry], None] | None = None
 
     def _path_limits(self) -> MirrorLimits:
         """The spot's speed and acceleration limits on paths, in the left (lead) image, from
@@ -332,6 +335,8 @@ class Console:
             self._history.append(tel)
             self._frames = self.loop.last_frames
             self._stamps = {c: f.stamp_s for c, f in self.loop.last_grab.items()}
+        if self.record_hook is not None:
+            self.record_hook(tel)
         if self.health.ok != self._health_ok:
             self._health_ok = self.health.ok
             self._warn(self.calibration_hint() if not self._health_ok else self.health.message)

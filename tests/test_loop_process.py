@@ -75,6 +75,14 @@ def test_runs_in_another_process_and_servoes_to_a_click(rc):
     assert abs(tel.spots["left"][0] - 300.0) < 0.3 and abs(tel.spots["left"][1] - 260.0) < 0.3
     assert rc.loop_hz > 100
     assert set(rc.latest_frames()) == {"left", "right"}
+    # The history is the web process's copy, streamed by the child: every step, in order,
+    # and the record of the step that applied a command is there once the command returns.
+    rc.set_target("left", 310.0, 250.0)
+    hist = rc.history()
+    assert hist[-1].targets["left"] == (310.0, 250.0)
+    its = [t.iteration for t in hist]
+    assert its == list(range(its[0], its[0] + len(its))) and len(its) > 100
+    assert rc.history(since_s=hist[-5].t_s) == hist[-4:]
 
 
 def test_errors_cross_the_process_with_their_status(rc):
