@@ -103,15 +103,16 @@ def _resolve(base: Path, name: str | None) -> Path | None:
 def sim_bench(*, specular: bool = False, camera_fps: float | None = 100.0,
               surface: Literal["plane", "sphere"] = "plane",
               tissue_motion: Literal["none", "breathing", "pulse", "all"] = "none",
-              breathing_mm: float = 2.0, pulse_mm: float = 0.2) -> OpenedBench:
+              breathing_mm: float = 2.0, pulse_mm: float = 0.2,
+              readout: Literal["pipelined", "sync"] = "pipelined") -> OpenedBench:
     """The simulated Table II bench, calibrated (``--bench sim``, with these scene options;
-    ``tissue_motion``: :func:`servo.sim.motion.tissue_motion`). ValueError names a bad
-    option."""
+    ``tissue_motion``: :func:`servo.sim.motion.tissue_motion`; ``readout``:
+    :class:`servo.sim.SimulatedBench`). ValueError names a bad option."""
     spec = load_bench_spec(SIM_BENCH)
     try:
         sim = SimSpec(surface=surface, specular=specular, camera_fps=camera_fps,
                       tissue_motion=tissue_motion, breathing_mm=breathing_mm,
-                      pulse_mm=pulse_mm)
+                      pulse_mm=pulse_mm, readout=readout)
     except ValidationError as exc:
         err = exc.errors()[0]
         raise ValueError(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}") from None
@@ -196,7 +197,7 @@ def _open_simulated(spec: BenchSpec, path: Path) -> OpenedBench:
                            pulse_mm=spec.sim.pulse_mm)
     sim = SimulatedBench(_sim_rig(spec), render=RenderConfig(specular=spec.sim.specular),
                          driver_config=cfg, camera_fps=spec.sim.camera_fps,
-                         tissue_motion=motion)
+                         tissue_motion=motion, readout=spec.sim.readout)
     sim.name = spec.name
     if spec.cameras.left.backend == "sim":
         if spec.cameras.right is None:

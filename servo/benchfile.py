@@ -250,6 +250,11 @@ class SimSpec(_Strict):
     specular: bool = False
     camera_fps: PositiveFloat | None = Field(100.0, description="exposures per second of "
                                                                 "the simulated cameras")
+    readout: Literal["pipelined", "sync"] = Field(
+        "pipelined", description="pipelined: each exposure is rendered in a worker thread "
+                                 "and delivered one loop step later (a camera's readout), "
+                                 "so the loop thread only detects; sync: rendered in the "
+                                 "loop's grab (servo.sim.SimulatedBench)")
     tissue_motion: Literal["none", "breathing", "pulse", "all"] = Field(
         "none", description="physiological motion of the simulated tissue "
                             "(servo.sim.motion)")

@@ -232,6 +232,47 @@ def test_camera_slower_than_the_loop(bench_and_cal):
         SimulatedBench(render=None, camera_fps=0.0)
 
 
+def test_pipelined_readout_delivers_each_exposure_one_grab_later(bench_and_cal):
+    """``readout="pipelined"`` (the console's benches): an exposure is rendered in a worker
+    from the mirror's angles at the exposure and handed over by the next grab, stamped with
+    the exposure time. Against the same bench rendering in the grab (``"sync"``) driven by
+    the same mirror moves: every frame is the same image with the same stamp, one grab
+    later; and the loop still servos to < 0.2 px."""
+    benches = {r: SimulatedBench(render=RenderConfig(specular=False), camera_fps=100.0,
+                                 readout=r) for r in ("sync", "pipelined")}
+    seen: dict[str, dict[int, tuple[int, float, np.ndarray]]] = {r: {} for r in benches}
+    for k in range(40):
+        q = (0.002 * np.sin(0.2 * k), 0.0015 * k / 40)  # the mirror moves all the time
+        for r, b in benches.items():
+            b.driver.command_angles(q)
+            f = b.cameras.grab()["left"]
+            seen[r].setdefault(f.seq, (k, f.stamp_s, f.image))
+            b.advance(0.002)
+    sync, pipe = seen["sync"], seen["pipelined"]
+    assert len(pipe) >= 8 and set(pipe) <= set(sync)
+    for seq, (k, stamp, image) in pipe.items():
+        k_sync, stamp_sync, image_sync = sync[seq]
+        assert stamp == stamp_sync and np.array_equal(image, image_sync), seq
+        # The first exposure (no frame to give yet) is rendered in the grab.
+        assert k == k_sync + (0 if seq == min(pipe) else 1), (seq, k, k_sync)
+    with pytest.raises(ValueError, match="readout"):
+        SimulatedBench(render=None, readout="async")
+    _, cal = bench_and_cal
+    bench = benches["pipelined"]
+    loop = ServoLoop(bench, bench.rig.steering, calibration=cal, config=LoopConfig())
+    rng = np.random.default_rng(12)
+    for _ in range(3):
+        q0, target = random_move(bench.rig, rng, min_px=60.0, limit_rad=0.06)
+        bench.driver.command_angles(q0)
+        bench.settle(0.1)
+        loop.set_target(target)
+        loop.start()
+        tel = loop.run(1200)
+        assert tel[-1].state == "converged", tel[-1]
+        assert max(_truth_error(bench, target).values()) < 0.2
+    bench.close()
+
+
 def test_spot_exposure_advice_per_camera(bench_and_cal):
     """The loop reports each camera's last spot's saturation, contrast and advice, by that
     camera's detector thresholds; no spot, no advice."""

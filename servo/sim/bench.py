@@ -77,6 +77,14 @@ class SimulatedBench:
         small machine.
     tissue_motion : physiological motion of the tissue (:mod:`servo.sim.motion`) in bench
         time; ``None``: still (also when the rig's tissue already moves, it keeps its own).
+    readout : with a ``camera_fps``, when an exposure's frames are delivered.
+        ``"sync"``: rendered in the :meth:`grab` that takes the exposure and returned by
+        it. ``"pipelined"``: rendered in a worker thread from the mirror's angles at the
+        exposure, and returned by the next :meth:`grab` (one loop period of readout
+        latency, stamped with the exposure time), as a real camera hands over a finished
+        frame after its readout: the loop thread then only detects, and its steps keep the
+        period (rendering the stereo pair took 2-3 ms of a 2 ms step). The console's
+        benches use it.
     """
 
     def __init__(
@@ -89,9 +97,14 @@ class SimulatedBench:
         surface: Literal["plane", "sphere"] = "plane",
         camera_fps: float | None = None,
         tissue_motion: TissueMotion | None = None,
+        readout: Literal["sync", "pipelined"] = "sync",
     ) -> None:
         if camera_fps is not None and not (np.isfinite(camera_fps) and camera_fps > 0):
             raise ValueError(f"camera_fps must be positive and finite, got {camera_fps!r}")
+        if readout not in ("sync", "pipelined"):
+            raise ValueError(f"readout must be 'sync' or 'pipelined', got {readout!r}")
+        self.readout = readout
+        self._exposure = None  # pipelined: (stamp_s, future of {camera: image})
         self.camera_fps = camera_fps
         self._next_exposure_s = 0.0
         self.rig = rig if rig is not None else table2_rig(surface=surface)
@@ -147,6 +160,9 @@ class SimulatedBench:
 
     def _make_renderers(self) -> None:
         self._ahead = None  # rendered for the renderers replaced here
+        if self.readout == "pipelined":  # the next grab renders the new scene at once
+            self._exposure = None
+            self._last = {}
         self.renderers = {}
         if self.render_config is not None:
             cls = MovingTissueRenderer if self.tissue_moves else CameraRenderer
@@ -244,6 +260,9 @@ class SimulatedBench:
         """One frame per camera at the current mirror position."""
         if not self.renderers:
             return {}
+        if self.camera_fps is not None and self.readout == "pipelined" and (
+                self._exposure is not None or self._frames_recent()):
+            return self._grab_pipelined()
         if self.camera_fps is not None:
             if self.time_s + 1e-9 < self._next_exposure_s and set(self._last) >= set(
                     self.renderers):
@@ -261,11 +280,62 @@ class SimulatedBench:
         self._render_ahead()
         return out
 
-    def _covered(self, camera: str, image: np.ndarray) -> np.ndarray:
-        mask = self.covers.get(camera)
+    def _covered(self, camera: str, image: np.ndarray, covers: dict | None = None
+                 ) -> np.ndarray:
+        mask = (self.covers if covers is None else covers).get(camera)
         if mask is not None:
             image[mask] = _STEEL
         return image
+
+    def _frames_recent(self) -> bool:
+        """Every camera has a frame from one of the last two exposure periods."""
+        return set(self._last) >= set(self.renderers) and all(
+            self.time_s - t < 2.0 / self.camera_fps for t, _ in self._last.values())
+
+    def _grab_pipelined(self) -> dict[str, Frame]:
+        """``readout="pipelined"``: deliver the exposure taken at an earlier grab (waiting
+        for its worker if it is not done), then take the next one if it is due. (When no
+        grab came for a while, e.g. the first, the exposure is rendered in the grab, so
+        that the frames given are not old.)"""
+        if self._exposure is not None:
+            stamp, fut = self._exposure
+            self._exposure = None
+            for c, image in fut.result().items():
+                if c not in self.frozen or c not in self._last:
+                    self._seq[c] = self._seq.get(c, 0) + 1
+                    self._last[c] = (stamp, Frame(image, stamp, self._seq[c]))
+        if self.time_s + 1e-9 >= self._next_exposure_s:
+            self._next_exposure_s = max(self._next_exposure_s + 1.0 / self.camera_fps,
+                                        self.time_s)
+            self._expose_in_worker()
+        return {c: self._last[c][1] for c in self.renderers}
+
+    def _expose_in_worker(self) -> None:
+        """Hand the exposure of this instant to the render worker: everything it needs is
+        taken now (mirror angles, tissue pose, which cameras see the beam, instruments),
+        because the loop goes on moving the mirror while it renders."""
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="sim-render")
+        t = self.time_s
+        rig = self.rig_at(t)
+        m_z = rig.steering.beam_direction(self.driver.angles_rad)
+        shown = {c: self.laser_on and c not in self.occluded for c in self.renderers}
+        renderers = dict(self.renderers)
+        covers = dict(self.covers)
+        moving = self.tissue_moves
+
+        def render() -> dict[str, np.ndarray]:
+            _, views = rig.spot_views(m_z)
+            out = {}
+            for c, r in renderers.items():
+                kw = {"clean": r.clean_frame(t)} if moving else {}
+                out[c] = self._covered(c, r.render(views[c] if shown[c] else None, **kw),
+                                       covers)
+            return out
+
+        self._exposure = (t, self._executor.submit(render))
 
     # Moving tissue at a camera rate: the next exposure's tissue (2-3 ms per camera) is
     # rendered ahead in a worker thread (OpenCV releases the GIL), so the loop step that
@@ -306,6 +376,7 @@ class SimulatedBench:
         """Laser off, mirror held; the renderer's worker thread (moving tissue) stopped."""
         self.treatment.set_emission(False)
         self.driver.hold()
+        self._exposure = None
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
