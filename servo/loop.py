@@ -166,6 +166,7 @@ class Telemetry:
             "mirror_rad": list(self.mirror_rad), "command_rad": list(self.command_rad),
             "volts": list(self.output_v), "event": self.event,
             "laser": self.laser, "faults": list(self.faults), "clock": self.clock_s,
+            "detect_s": self.detect_s, "control_s": self.control_s,
         }
 
 

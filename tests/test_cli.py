@@ -69,6 +69,13 @@ def test_loop_benchmark_prints_json():
     assert b["loop"] == "own process" and b["priority"]
     assert b["intervals"] > 100 and b["interval_p50_ms"] > 0  # the loop stepped, timed
     assert not b["loop_overrun_latched"]
+    assert b["steal_pct"] is None or 0 <= b["steal_pct"] <= 100
+    r = _run(["tools.loop_benchmark", "--floor", "--seconds", "1", "--busy", "1"], timeout=120)
+    assert r.returncode == 0, r.stderr
+    f = loads_strict(r.stdout)
+    assert f["loop"].startswith("empty") and f["busy_cores"] == 1
+    # An empty loop keeps a 2 ms schedule (its jitter is the machine's: not asserted).
+    assert 400 < f["steps_per_s"] <= 501 and f["interval_p50_ms"] > 0
 
 
 def test_console_bench_prints_json():
