@@ -252,9 +252,9 @@ class SimSpec(_Strict):
                                                                 "the simulated cameras")
     readout: Literal["pipelined", "sync"] = Field(
         "pipelined", description="pipelined: each exposure is rendered in a worker thread "
-                                 "and delivered one loop step later (a camera's readout), "
-                                 "so the loop thread only detects; sync: rendered in the "
-                                 "loop's grab (servo.sim.SimulatedBench)")
+                                 "and delivered 4 ms later (a camera's readout), so the "
+                                 "loop thread only detects; sync: rendered in the loop's "
+                                 "grab (servo.sim.SimulatedBench)")
     tissue_motion: Literal["none", "breathing", "pulse", "all"] = Field(
         "none", description="physiological motion of the simulated tissue "
                             "(servo.sim.motion)")

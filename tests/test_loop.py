@@ -234,10 +234,10 @@ def test_camera_slower_than_the_loop(bench_and_cal):
 
 def test_pipelined_readout_delivers_each_exposure_one_grab_later(bench_and_cal):
     """``readout="pipelined"`` (the console's benches): an exposure is rendered in a worker
-    from the mirror's angles at the exposure and handed over by the next grab, stamped with
-    the exposure time. Against the same bench rendering in the grab (``"sync"``) driven by
-    the same mirror moves: every frame is the same image with the same stamp, one grab
-    later; and the loop still servos to < 0.2 px."""
+    from the mirror's angles at the exposure and handed over by the first grab 4 ms
+    (``readout_s``) later, stamped with the exposure time. Against the same bench rendering
+    in the grab (``"sync"``) driven by the same mirror moves: every frame is the same image
+    with the same stamp, two 2 ms grabs later; and the loop still servos to < 0.2 px."""
     benches = {r: SimulatedBench(render=RenderConfig(specular=False), camera_fps=100.0,
                                  readout=r) for r in ("sync", "pipelined")}
     seen: dict[str, dict[int, tuple[int, float, np.ndarray]]] = {r: {} for r in benches}
@@ -254,9 +254,11 @@ def test_pipelined_readout_delivers_each_exposure_one_grab_later(bench_and_cal):
         k_sync, stamp_sync, image_sync = sync[seq]
         assert stamp == stamp_sync and np.array_equal(image, image_sync), seq
         # The first exposure (no frame to give yet) is rendered in the grab.
-        assert k == k_sync + (0 if seq == min(pipe) else 1), (seq, k, k_sync)
+        assert k == k_sync + (0 if seq == min(pipe) else 2), (seq, k, k_sync)
     with pytest.raises(ValueError, match="readout"):
         SimulatedBench(render=None, readout="async")
+    with pytest.raises(ValueError, match="readout_s"):
+        SimulatedBench(render=None, camera_fps=100.0, readout="pipelined", readout_s=0.01)
     _, cal = bench_and_cal
     bench = benches["pipelined"]
     loop = ServoLoop(bench, bench.rig.steering, calibration=cal, config=LoopConfig())

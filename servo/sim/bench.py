@@ -80,11 +80,13 @@ class SimulatedBench:
     readout : with a ``camera_fps``, when an exposure's frames are delivered.
         ``"sync"``: rendered in the :meth:`grab` that takes the exposure and returned by
         it. ``"pipelined"``: rendered in a worker thread from the mirror's angles at the
-        exposure, and returned by the next :meth:`grab` (one loop period of readout
-        latency, stamped with the exposure time), as a real camera hands over a finished
-        frame after its readout: the loop thread then only detects, and its steps keep the
-        period (rendering the stereo pair took 2-3 ms of a 2 ms step). The console's
-        benches use it.
+        exposure, and returned by the first :meth:`grab` ``readout_s`` after it (stamped
+        with the exposure time), as a real camera hands over a finished frame after its
+        readout: the loop thread then only detects, and its steps keep the period
+        (rendering the stereo pair took 2-3 ms of a 2 ms step). The console's benches use
+        it.
+    readout_s : the pipelined readout's latency (bench time, s; less than a frame
+        interval). The worker has that long to render the pair: 4 ms is two loop periods.
     """
 
     def __init__(
@@ -98,12 +100,16 @@ class SimulatedBench:
         camera_fps: float | None = None,
         tissue_motion: TissueMotion | None = None,
         readout: Literal["sync", "pipelined"] = "sync",
+        readout_s: float = 0.004,
     ) -> None:
         if camera_fps is not None and not (np.isfinite(camera_fps) and camera_fps > 0):
             raise ValueError(f"camera_fps must be positive and finite, got {camera_fps!r}")
         if readout not in ("sync", "pipelined"):
             raise ValueError(f"readout must be 'sync' or 'pipelined', got {readout!r}")
+        if camera_fps is not None and not 0 <= readout_s < 1.0 / camera_fps:
+            raise ValueError(f"readout_s must be in [0, 1/camera_fps), got {readout_s!r}")
         self.readout = readout
+        self.readout_s = float(readout_s)
         self._exposure = None  # pipelined: (stamp_s, future of {camera: image})
         self.camera_fps = camera_fps
         self._next_exposure_s = 0.0
@@ -293,18 +299,20 @@ class SimulatedBench:
             self.time_s - t < 2.0 / self.camera_fps for t, _ in self._last.values())
 
     def _grab_pipelined(self) -> dict[str, Frame]:
-        """``readout="pipelined"``: deliver the exposure taken at an earlier grab (waiting
-        for its worker if it is not done), then take the next one if it is due. (When no
-        grab came for a while, e.g. the first, the exposure is rendered in the grab, so
-        that the frames given are not old.)"""
-        if self._exposure is not None:
+        """``readout="pipelined"``: deliver the exposure taken ``readout_s`` ago or more
+        (waiting for its worker if it is not done), then take the next one if it is due.
+        (When no grab came for a while, e.g. the first, the exposure is rendered in the
+        grab, so that the frames given are not old.)"""
+        due = self.time_s + 1e-9 >= self._next_exposure_s
+        if self._exposure is not None and (
+                due or self.time_s + 1e-9 >= self._exposure[0] + self.readout_s):
             stamp, fut = self._exposure
             self._exposure = None
             for c, image in fut.result().items():
                 if c not in self.frozen or c not in self._last:
                     self._seq[c] = self._seq.get(c, 0) + 1
                     self._last[c] = (stamp, Frame(image, stamp, self._seq[c]))
-        if self.time_s + 1e-9 >= self._next_exposure_s:
+        if due:
             self._next_exposure_s = max(self._next_exposure_s + 1.0 / self.camera_fps,
                                         self.time_s)
             self._expose_in_worker()
