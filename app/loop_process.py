@@ -94,7 +94,10 @@ _METHODS = frozenset({
     "warnings", "zones",
 })
 _PROPERTIES = frozenset({"running", "loop_hz", "fps", "session_id"})
-_BLOCKING = frozenset({"wait_jpeg"})  # may wait a second: a thread of its own, not the pool
+# Calls that may wait a second (an MJPEG stream's next frame): a pool of their own, so that
+# they neither hold up the other calls nor start a thread per frame.
+_BLOCKING = frozenset({"wait_jpeg"})
+BLOCKING_WORKERS = 16  # streams waiting at once; more wait their turn
 _FAULT = "loop_process"
 GC_FULL_EVERY = 1000  # gen-1 collections per full one (CPython's default: 10)
 HANG_S = 1.0  # no step for this long: hung (a long step is the loop's own loop_overrun)
@@ -258,6 +261,7 @@ def _serve(conn, console, records: deque) -> None:
     """
     send_lock = threading.Lock()
     pool = ThreadPoolExecutor(max_workers=8, thread_name_prefix="rpc")
+    waits = ThreadPoolExecutor(max_workers=BLOCKING_WORKERS, thread_name_prefix="rpc-wait")
     stop = threading.Event()
 
     def send_records() -> None:  # with send_lock held
@@ -308,13 +312,13 @@ def _serve(conn, console, records: deque) -> None:
             if name not in _METHODS and name not in _PROPERTIES:
                 reply(call_id, False, AttributeError(f"not a console call: {name!r}"))
             elif name in _BLOCKING:
-                threading.Thread(target=run, args=(call_id, name, args, kwargs),
-                                 daemon=True).start()
+                waits.submit(run, call_id, name, args, kwargs)
             else:
                 pool.submit(run, call_id, name, args, kwargs)
     finally:
         stop.set()
         pool.shutdown(wait=False, cancel_futures=True)
+        waits.shutdown(wait=False, cancel_futures=True)
 
 
 class RemoteConsole:

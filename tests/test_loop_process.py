@@ -85,6 +85,27 @@ def test_runs_in_another_process_and_servoes_to_a_click(rc):
     assert rc.history(since_s=hist[-5].t_s) == hist[-4:]
 
 
+def test_stream_frames_wait_in_a_pool_and_every_waiter_gets_one(rc):
+    """MJPEG streams wait for the next frame in the loop process (``wait_jpeg``): more
+    waiters at once than that pool has workers still each get a newer JPEG."""
+    seq0, first = rc.wait_jpeg("left", 0, 2.0)
+    assert seq0 > 0 and first[:2] == b"\xff\xd8"
+    got: list[int] = []
+    lock = threading.Lock()
+
+    def wait() -> None:
+        seq, jpg = rc.wait_jpeg("left", seq0, 2.0)
+        with lock:
+            got.append(seq if jpg and jpg[:2] == b"\xff\xd8" else -1)
+
+    waiters = [threading.Thread(target=wait) for _ in range(24)]  # pool: 16 workers
+    for t in waiters:
+        t.start()
+    for t in waiters:
+        t.join(15.0)
+    assert len(got) == 24 and min(got) > seq0, got
+
+
 def test_errors_cross_the_process_with_their_status(rc):
     """The same refusal, status and message as the in-process console's."""
     local = Console(ConsoleOptions())  # not started: its commands run in the caller
