@@ -232,7 +232,7 @@ def test_camera_slower_than_the_loop(bench_and_cal):
         SimulatedBench(render=None, camera_fps=0.0)
 
 
-def test_pipelined_readout_delivers_each_exposure_one_grab_later(bench_and_cal):
+def test_pipelined_readout_delivers_each_exposure_after_its_readout(bench_and_cal):
     """``readout="pipelined"`` (the console's benches): an exposure is rendered in a worker
     from the mirror's angles at the exposure and handed over by the first grab 4 ms
     (``readout_s``) later, stamped with the exposure time. Against the same bench rendering

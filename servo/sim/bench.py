@@ -86,7 +86,8 @@ class SimulatedBench:
         (rendering the stereo pair took 2-3 ms of a 2 ms step). The console's benches use
         it.
     readout_s : the pipelined readout's latency (bench time, s; less than a frame
-        interval). The worker has that long to render the pair: 4 ms is two loop periods.
+        interval). The worker has that long to render the pair. Default 4 ms (two loop
+        periods), or half a frame interval for cameras faster than 125 fps.
     """
 
     def __init__(
@@ -100,13 +101,15 @@ class SimulatedBench:
         camera_fps: float | None = None,
         tissue_motion: TissueMotion | None = None,
         readout: Literal["sync", "pipelined"] = "sync",
-        readout_s: float = 0.004,
+        readout_s: float | None = None,
     ) -> None:
         if camera_fps is not None and not (np.isfinite(camera_fps) and camera_fps > 0):
             raise ValueError(f"camera_fps must be positive and finite, got {camera_fps!r}")
         if readout not in ("sync", "pipelined"):
             raise ValueError(f"readout must be 'sync' or 'pipelined', got {readout!r}")
-        if camera_fps is not None and not 0 <= readout_s < 1.0 / camera_fps:
+        if readout_s is None:
+            readout_s = 0.004 if camera_fps is None else min(0.004, 0.5 / camera_fps)
+        elif camera_fps is not None and not 0 <= readout_s < 1.0 / camera_fps:
             raise ValueError(f"readout_s must be in [0, 1/camera_fps), got {readout_s!r}")
         self.readout = readout
         self.readout_s = float(readout_s)
