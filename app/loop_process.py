@@ -77,7 +77,7 @@ from typing import Any
 
 from servo.loop import Telemetry
 
-from .runtime import CommandError, ConsoleOptions
+from .runtime import CommandError, ConsoleOptions, records_since
 
 __all__ = ["LoopProcessError", "LoopProcessSpec", "RemoteConsole", "raise_priority"]
 
@@ -573,9 +573,7 @@ class RemoteConsole:
     def history(self, since_s: float | None = None) -> list[Telemetry]:
         """The recent records (the child's ``history``, from the web process's copy)."""
         with self._history_lock:
-            if since_s is None:
-                return list(self._history)
-            return [t for t in self._history if t.t_s > since_s]
+            return records_since(self._history, since_s)
 
     def last_telemetry(self) -> Telemetry | None:
         # Asked of the child (one record: fast to pickle), so that it is the record of the

@@ -56,7 +56,7 @@ from .heartbeats import HeartbeatMonitor
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CommandError", "Console", "ConsoleOptions"]
+__all__ = ["CommandError", "Console", "ConsoleOptions", "records_since"]
 
 Camera = Literal["left", "right"]
 
@@ -119,6 +119,13 @@ class ConsoleOptions:
     # "auto" is on where the tissue is known to stay still (the simulated bench without
     # --tissue-motion), off on real benches; never with tissue tracking.
     learn_background: Literal["auto", "on", "off"] = "auto"
+
+
+def records_since(records, since_s: float | None) -> list[Telemetry]:
+    """The records (oldest first) made after ``since_s`` (bench time, s); all when None."""
+    if since_s is None:
+        return list(records)
+    return [t for t in records if t.t_s > since_s]
 
 
 class Console:
@@ -528,9 +535,7 @@ class Console:
 
     def history(self, since_s: float | None = None) -> list[Telemetry]:
         with self._lock:
-            if since_s is None:
-                return list(self._history)
-            return [t for t in self._history if t.t_s > since_s]
+            return records_since(self._history, since_s)
 
     def last_telemetry(self) -> Telemetry | None:
         with self._lock:

@@ -27,6 +27,21 @@ def _truth_error(bench, target):
     return {c: float(np.linalg.norm(ideal[c] - target[c])) for c in target}
 
 
+def _servo_from_random_starts(bench, loop, *, seed: int, starts: int = 3) -> None:
+    """The loop (stereo) converges from ``starts`` random mirror angles to a random target,
+    the true spot ending < 0.2 px from it in both images."""
+    rng = np.random.default_rng(seed)
+    for _ in range(starts):
+        q0, target = random_move(bench.rig, rng, min_px=60.0, limit_rad=0.06)
+        bench.driver.command_angles(q0)
+        bench.settle(0.1)
+        loop.set_target(target)
+        loop.start()
+        tel = loop.run(1200)
+        assert tel[-1].state == "converged", tel[-1]
+        assert max(_truth_error(bench, target).values()) < 0.2
+
+
 @pytest.mark.parametrize("mode", ["mono", "stereo"])
 @pytest.mark.parametrize("law", ["geodesic", "linear"])
 def test_rendered_loop_converges_under_0p2_px(bench_and_cal, mode, law):
@@ -207,16 +222,7 @@ def test_camera_slower_than_the_loop(bench_and_cal):
     new = [i for i in range(1, 25) if frames[i] is not frames[i - 1]]
     assert new == [5, 10, 15, 20], new  # a new exposure every 5 steps (10 ms)
     assert calls.count("left") == calls.count("right") == 5  # one detection per exposure
-    rng = np.random.default_rng(11)
-    for _ in range(3):
-        q0, target = random_move(bench.rig, rng, min_px=60.0, limit_rad=0.06)
-        bench.driver.command_angles(q0)
-        bench.settle(0.1)
-        loop.set_target(target)
-        loop.start()
-        tel = loop.run(1200)
-        assert tel[-1].state == "converged", tel[-1]
-        assert max(_truth_error(bench, target).values()) < 0.2
+    _servo_from_random_starts(bench, loop, seed=11)
     # One exposure without the spot (5 loop steps) is one lost frame: held, not a fault;
     # two exposures latch spot_lost.
     loop.arm()
@@ -262,16 +268,7 @@ def test_pipelined_readout_delivers_each_exposure_after_its_readout(bench_and_ca
     _, cal = bench_and_cal
     bench = benches["pipelined"]
     loop = ServoLoop(bench, bench.rig.steering, calibration=cal, config=LoopConfig())
-    rng = np.random.default_rng(12)
-    for _ in range(3):
-        q0, target = random_move(bench.rig, rng, min_px=60.0, limit_rad=0.06)
-        bench.driver.command_angles(q0)
-        bench.settle(0.1)
-        loop.set_target(target)
-        loop.start()
-        tel = loop.run(1200)
-        assert tel[-1].state == "converged", tel[-1]
-        assert max(_truth_error(bench, target).values()) < 0.2
+    _servo_from_random_starts(bench, loop, seed=12)
     bench.close()
 
 

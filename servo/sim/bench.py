@@ -261,9 +261,11 @@ class SimulatedBench:
             v.uv_px if v.visible and c not in self.occluded and self.laser_on else None),
             self._last_ideal if self.renderers else None) for c, v in views.items()}
 
-    def _new_frame(self, camera: str, image: np.ndarray) -> Frame:
+    def _new_frame(self, camera: str, image: np.ndarray, stamp_s: float | None = None
+                   ) -> Frame:
+        """The camera's next frame, stamped ``stamp_s`` (its exposure; default now)."""
         self._seq[camera] = self._seq.get(camera, 0) + 1
-        return Frame(image, self.time_s, self._seq[camera])
+        return Frame(image, self.time_s if stamp_s is None else stamp_s, self._seq[camera])
 
     def _grab(self) -> dict[str, Frame]:
         """One frame per camera at the current mirror position."""
@@ -296,6 +298,14 @@ class SimulatedBench:
             image[mask] = _STEEL
         return image
 
+    def _render_worker(self):
+        """The one thread that renders ahead (started at first use)."""
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="sim-render")
+        return self._executor
+
     def _frames_recent(self) -> bool:
         """Every camera has a frame from one of the last two exposure periods."""
         return set(self._last) >= set(self.renderers) and all(
@@ -313,8 +323,7 @@ class SimulatedBench:
             self._exposure = None
             for c, image in fut.result().items():
                 if c not in self.frozen or c not in self._last:
-                    self._seq[c] = self._seq.get(c, 0) + 1
-                    self._last[c] = (stamp, Frame(image, stamp, self._seq[c]))
+                    self._last[c] = (stamp, self._new_frame(c, image, stamp))
         if due:
             self._next_exposure_s = max(self._next_exposure_s + 1.0 / self.camera_fps,
                                         self.time_s)
@@ -325,10 +334,6 @@ class SimulatedBench:
         """Hand the exposure of this instant to the render worker: everything it needs is
         taken now (mirror angles, tissue pose, which cameras see the beam, instruments),
         because the loop goes on moving the mirror while it renders."""
-        if self._executor is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._executor = ThreadPoolExecutor(1, thread_name_prefix="sim-render")
         t = self.time_s
         rig = self.rig_at(t)
         m_z = rig.steering.beam_direction(self.driver.angles_rad)
@@ -346,7 +351,7 @@ class SimulatedBench:
                                        covers)
             return out
 
-        self._exposure = (t, self._executor.submit(render))
+        self._exposure = (t, self._render_worker().submit(render))
 
     # Moving tissue at a camera rate: the next exposure's tissue (2-3 ms per camera) is
     # rendered ahead in a worker thread (OpenCV releases the GIL), so the loop step that
@@ -354,15 +359,11 @@ class SimulatedBench:
     def _render_ahead(self) -> None:
         if not (self.tissue_moves and self.camera_fps is not None and self._dt_s > 0):
             return
-        if self._executor is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._executor = ThreadPoolExecutor(1, thread_name_prefix="sim-render")
         # The next exposure is taken at the first step at or after _next_exposure_s.
         k = max(1, int(np.ceil((self._next_exposure_s - self.time_s) / self._dt_s - 1e-6)))
         t = self.time_s + k * self._dt_s
         renderers = dict(self.renderers)
-        self._ahead = (t, self._executor.submit(
+        self._ahead = (t, self._render_worker().submit(
             lambda: {c: r.clean_frame(t) for c, r in renderers.items()}))
 
     def _rendered_ahead(self) -> dict[str, np.ndarray] | None:
