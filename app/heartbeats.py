@@ -32,11 +32,12 @@ class HeartbeatMonitor:
         self._gaps: deque[tuple[float, float]] = deque(maxlen=max_gaps)  # (arrival_s, gap_s)
         self._last_s: float | None = None
 
-    def beat(self) -> None:
-        """A heartbeat arrived now."""
-        now = self._clock()
+    def beat(self, *, at_s: float | None = None) -> None:
+        """A heartbeat arrived at ``at_s`` (the clock's time; now if None)."""
+        now = self._clock() if at_s is None else min(at_s, self._clock())
         with self._lock:
             if self._last_s is not None:
+                now = max(now, self._last_s)  # two clients' beats may cross on the way
                 self._gaps.append((now, now - self._last_s))
             self._last_s = now
 

@@ -1010,11 +1010,14 @@ class Console:
     def disarm(self) -> dict:
         return self.submit(lambda: {"laser": self.loop.disarm()})
 
-    def heartbeat(self, fire: bool) -> dict:
-        self.heartbeats.beat()  # on arrival, before the loop thread applies it
+    def heartbeat(self, fire: bool, *, received_s: float | None = None) -> dict:
+        """Operator presence. ``received_s``: when it reached the server (``time.monotonic``,
+        the loop's clock here; now if None): the gap statistics and the presence timeout run
+        from its arrival, not from when the queue behind it let it through."""
+        self.heartbeats.beat(at_s=received_s)
 
         def run() -> dict:
-            self.loop.heartbeat(fire)
+            self.loop.heartbeat(fire, received_s=received_s)
             return {"laser": self.loop.laser, "fire": fire}
         return self.submit(run)
 

@@ -510,9 +510,21 @@ class ServoLoop:
                       "advice": None if advice is None else advice[0]}
         return out
 
-    def heartbeat(self, fire: bool) -> None:
-        """Operator presence (every 100 ms from the page); ``fire``: hold-to-fire pressed."""
-        self.interlock.heartbeat(self.clock(), fire)
+    def heartbeat(self, fire: bool, *, received_s: float | None = None) -> None:
+        """Operator presence (every 100 ms from the page); ``fire``: hold-to-fire pressed.
+
+        ``received_s``: when the heartbeat reached the server (the loop's clock), if it waited
+        in a queue before this step applied it. The presence timeout then runs from its
+        arrival, not from now: never later than now, so the interlock can only get stricter
+        (the operator was there when it was sent, before it arrived)."""
+        now_s = self.clock()
+        if received_s is None:
+            at_s = now_s
+        elif not isinstance(received_s, (int, float)) or not math.isfinite(received_s):
+            raise ValueError(f"received_s must be a finite time (s), got {received_s!r}")
+        else:
+            at_s = min(float(received_s), now_s)
+        self.interlock.heartbeat(at_s, fire)
 
     def trip(self, code: str, message: str) -> None:
         """Latch a fault now: laser STANDBY, servoing stopped, goals dropped, mirror held."""

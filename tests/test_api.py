@@ -389,3 +389,41 @@ def test_websocket_needs_token(client):
         with pytest.raises(WebSocketDisconnect) as exc, client.websocket_connect(url) as ws:
             ws.receive_json()
         assert exc.value.code == 1008
+
+
+def test_websocket_reads_ahead_and_stamps_each_message_on_arrival(client, console,
+                                                                  monkeypatch):
+    """While one message is being answered the socket is still read: a heartbeat sent
+    behind a slow answer counts from its arrival (the presence timeout too), the replies
+    keep their order, and what was sent before closing is still carried out."""
+    from app.api.commands import CommandExecutor
+
+    seen: dict[str, tuple[float, float, float]] = {}  # id -> (received_s, start, end)
+    original = CommandExecutor.handle_message
+
+    def slow_first(self, raw, client_id, *, received_s=None):
+        start = time.monotonic()
+        if '"slow"' in raw:
+            time.sleep(0.4)
+        reply = original(self, raw, client_id, received_s=received_s)
+        seen[str(reply["id"])] = (received_s, start, time.monotonic())
+        return reply
+
+    monkeypatch.setattr(CommandExecutor, "handle_message", slow_first)
+    with client.websocket_connect(f"/ws?token={TOKEN}&client=tester&role=presence") as ws:
+        ws.send_json({"type": "state", "id": "slow"})
+        time.sleep(0.05)
+        ws.send_json({"type": "heartbeat", "id": "hb", "fire": False})
+        assert [ws.receive_json()["id"] for _ in range(2)] == ["slow", "hb"]
+        hb_received, hb_start, _ = seen["hb"]
+        slow_received, _, slow_end = seen["slow"]
+        assert slow_received < hb_received < slow_end - 0.3  # read while "slow" ran
+        assert hb_start >= slow_end  # but carried out after it, in order
+        before_s = time.monotonic()
+        age_ms = console.heartbeat_summary()["age_ms"]  # from its arrival, rounded to 0.1
+        assert age_ms >= (before_s - hb_received) * 1e3 - 0.1, age_ms
+        assert not console.loop.interlock.presence(hb_received + 0.31)
+        ws.send_json({"type": "stop", "id": "last"})
+    _wait(client, lambda s: s["servo"] == "stopped" or "stop" in
+          [f["code"] for f in s["faults"]])
+    assert "last" in seen

@@ -789,3 +789,28 @@ def test_no_emission_while_the_spot_is_in_a_zone(cal):
     assert all(t.error_px < 2.0 for t in tel)
     for t, inz in zip(tel, in_zone, strict=True):
         assert (t.laser == "emitting") == (not inz), t
+
+
+def test_presence_runs_from_a_heartbeats_arrival_not_from_when_it_was_applied(cal):
+    """A heartbeat that waited in a queue (the web side busy) keeps presence only 0.3 s
+    from when it reached the server; a stamp later than now counts as now (the interlock
+    can only get stricter); a stamp that is not a finite time is a ValueError naming it."""
+    bench, loop = make_loop(cal, (-0.06, -0.05))
+    op, _ = converge_emitting(loop, bench, spots_at((-0.06, -0.05)))
+    op.present = False
+    arrived_s = loop.clock()
+    while loop.clock() < arrived_s + 0.15:  # it reached the server, then waited 0.15 s
+        tel = op.step()
+    assert tel.laser == "emitting"  # the operator's last heartbeat (<= 0.25 s ago) holds
+    loop.heartbeat(True, received_s=arrived_s)
+    tel = op.run_until(lambda t: t.laser != "emitting", 200)
+    lapse = tel[-1]
+    assert lapse.event == "heartbeat_lost" and lapse.laser == "standby"
+    assert 0.3 < lapse.t_s - arrived_s <= 0.3 + PERIOD_S + 1e-9
+    # From the future: as if it arrived now.
+    loop.heartbeat(False, received_s=loop.clock() + 10.0)
+    now_s = loop.clock()
+    assert loop.interlock.presence(now_s + 0.3) and not loop.interlock.presence(now_s + 0.31)
+    for bad in (math.nan, math.inf, "soon"):
+        with pytest.raises(ValueError, match="received_s"):
+            loop.heartbeat(True, received_s=bad)

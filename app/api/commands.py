@@ -75,8 +75,10 @@ COMMANDS: dict[str, CommandSpec] = {
     "clear": _spec(None, "POST", "/api/clear", lambda c, _: c.clear()),
     "undo": _spec(None, "POST", "/api/undo", lambda c, _: c.undo()),
     "arm": _spec(None, "POST", "/api/laser/arm", lambda c, _: c.arm()),
+    # received_s: when it reached the server (see CommandExecutor.execute).
     "heartbeat": _spec(HeartbeatIn, "POST", "/api/heartbeat",
-                       lambda c, b: c.heartbeat(b.fire), kind="heartbeat"),
+                       lambda c, b, received_s=None: c.heartbeat(b.fire, received_s=received_s),
+                       kind="heartbeat"),
     "reset": _spec(None, "POST", "/api/stop/reset", lambda c, _: c.reset()),
     "zone_add": _spec(ZoneIn, "POST", "/api/zones", lambda c, b: c.add_zone(b.camera, b.points)),
     "zone_delete": _spec(ZoneRef, "DELETE", "/api/zones/{zone}",
@@ -132,9 +134,12 @@ class CommandExecutor:
         out["control"] = self.lease.to_json()
         return out
 
-    def execute(self, name: str, client: str, body: BaseModel | None) -> Any:
+    def execute(self, name: str, client: str, body: BaseModel | None, *,
+                received_s: float | None = None) -> Any:
         """Run command ``name`` for ``client``; raises :class:`CommandError` (status,
-        message) when refused."""
+        message) when refused. ``received_s`` (``time.monotonic``): when the message reached
+        the server; a heartbeat's presence runs from then (the time it then waited for a
+        worker thread, or behind the socket's previous message, is not the link's)."""
         spec = COMMANDS[name]
         args = None if body is None else body.model_dump()
         console = self.console
@@ -147,7 +152,8 @@ class CommandExecutor:
                     self.lease.claim(client, heartbeat=(name == "heartbeat"))
                 except LeaseHeld as exc:
                     raise CommandError(409, str(exc)) from exc
-            result = spec.run(console, body)
+            result = (spec.run(console, body, received_s=received_s)
+                      if name == "heartbeat" else spec.run(console, body))
         except CommandError as exc:
             if name != "heartbeat" or self._audit_heartbeat(client, body, exc.status):
                 console.audit(client=client, command=name, args=args, ok=False,
@@ -169,8 +175,10 @@ class CommandExecutor:
             last.pop(next(iter(last)))
         return changed
 
-    def handle_message(self, raw: str, client: str) -> dict:
-        """One WebSocket text message -> its reply (never raises)."""
+    def handle_message(self, raw: str, client: str, *, received_s: float | None = None
+                       ) -> dict:
+        """One WebSocket text message -> its reply (never raises); ``received_s`` as in
+        :meth:`execute`."""
         if len(raw) > self.max_message_bytes:
             return _reply(None, status=413,
                           error=f"message too large (limit {self.max_message_bytes} bytes)")
@@ -191,7 +199,8 @@ class CommandExecutor:
             if model is not None:
                 fields = {k: v for k, v in msg.items() if k not in ("type", "id")}
                 body = model.model_validate(fields)
-            return _reply(cmd.id, result=self.execute(cmd.type, client, body))
+            return _reply(cmd.id, result=self.execute(cmd.type, client, body,
+                                                      received_s=received_s))
         except CommandError as exc:
             return _reply(cmd.id, status=exc.status, error=exc.message)
         except ValueError as exc:  # pydantic ValidationError is a ValueError

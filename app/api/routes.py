@@ -3,6 +3,7 @@ at their table's method and path."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Annotated, Any
 
@@ -40,10 +41,11 @@ commands = APIRouter(dependencies=[Depends(require_token)])
 sessions = APIRouter(prefix="/api", dependencies=[Depends(require_token)])
 
 
-def _run(name: str, request: Request, ctx: ApiContext, body: BaseModel | None = None) -> Any:
+def _run(name: str, request: Request, ctx: ApiContext, body: BaseModel | None = None, *,
+         received_s: float | None = None) -> Any:
     """A REST command through the executor; a refusal becomes its HTTP status."""
     try:
-        return ctx.executor.execute(name, client_of(request), body)
+        return ctx.executor.execute(name, client_of(request), body, received_s=received_s)
     except CommandError as exc:
         raise HTTPException(exc.status, exc.message) from exc
 
@@ -188,7 +190,7 @@ def laser_disarm(request: Request, ctx: Context) -> dict:
 
 @_route("heartbeat", "Operator presence every 100 ms; fire = hold-to-fire pressed")
 def heartbeat(body: HeartbeatIn, request: Request, ctx: Context) -> dict:
-    return _run("heartbeat", request, ctx, body)
+    return _run("heartbeat", request, ctx, body, received_s=time.monotonic())
 
 
 @_route("recover", "Move the mirror back to where the spot was last seen")

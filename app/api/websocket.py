@@ -6,6 +6,14 @@ each. The ``main`` socket (default) also gets telemetry pushed at :data:`TELEMET
 ``presence`` socket (the page's heartbeat worker) gets none, only its replies. Closing
 either releases the client's control lease and ends presence at once, without waiting for
 the heartbeat timeout. Refusals close with 1008 (origin, token, client id, role).
+
+A socket's messages are answered one at a time, in the order they came, but read as they
+come: each is stamped with its arrival (``time.monotonic``) and queued (at most
+:data:`QUEUED_MAX`; beyond that the socket is not read until one is answered). A
+heartbeat's presence runs from its arrival, so the time the previous message's answer took
+(it waits for the loop step that applied it) or a busy worker-thread pool does not widen the
+gaps the interlock sees. When the socket closes, what was received is still carried out, in
+order, and only then is presence released.
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ import asyncio
 import json
 import logging
 import time
+from collections.abc import Awaitable, Callable
 from typing import Literal, get_args
 
 from fastapi import APIRouter, WebSocket
@@ -26,11 +35,12 @@ from .dependencies import ApiContext, context_of
 from .jsonutil import json_default
 from .security import origin_allowed, token_from, token_matches
 
-__all__ = ["ROLES", "TELEMETRY_HZ", "Role", "router"]
+__all__ = ["QUEUED_MAX", "ROLES", "TELEMETRY_HZ", "Role", "router"]
 
 log = logging.getLogger(__name__)
 
 TELEMETRY_HZ = 40.0
+QUEUED_MAX = 32  # messages read ahead of the one being answered
 Role = Literal["main", "presence"]
 ROLES: tuple[str, ...] = get_args(Role)
 
@@ -87,6 +97,50 @@ async def _pusher(ws: WebSocket, ctx: ApiContext, client: str, sent: list[int]) 
         log.exception("telemetry push to %s failed", client)
 
 
+async def _receive_into(ws: WebSocket, queue: asyncio.Queue, slots: asyncio.Semaphore
+                        ) -> None:
+    """Read the socket's text messages into ``queue`` as ``(arrival_s, text)`` until it
+    closes (a binary frame closes it with 1003); ``slots`` (:data:`QUEUED_MAX`) bounds how
+    many are read ahead of the one being answered."""
+    try:
+        while True:
+            await slots.acquire()
+            message = await ws.receive()
+            arrival_s = time.monotonic()
+            if message["type"] == "websocket.disconnect":
+                return
+            raw = message.get("text")
+            if raw is None:  # a binary frame: not a command
+                await ws.close(code=1003, reason="text frames (JSON) only")
+                return
+            queue.put_nowait((arrival_s, raw))
+    except (WebSocketDisconnect, WebSocketDisconnected, RuntimeError):
+        pass  # the client went away
+
+
+async def _answer_then_end(ws: WebSocket, ctx: ApiContext, client: str,
+                           queue: asyncio.Queue, slots: asyncio.Semaphore,
+                           end: Callable[[], Awaitable[None]]) -> None:
+    """Carry out the queued messages in order and send each reply, until ``None`` (the
+    socket closed: the rest is still carried out, its replies dropped); then ``end``."""
+    can_send = True
+    try:
+        while (item := await queue.get()) is not None:
+            arrival_s, raw = item
+            reply = await run_in_threadpool(ctx.executor.handle_message, raw, client,
+                                            received_s=arrival_s)
+            slots.release()
+            if can_send:
+                try:
+                    await ws.send_text(json.dumps(reply, default=json_default))
+                except (WebSocketDisconnect, WebSocketDisconnected, RuntimeError, OSError):
+                    can_send = False  # gone while its reply was being sent
+    except Exception:
+        log.exception("answering the messages of %s failed", client)
+    finally:
+        await end()
+
+
 def _release_presence(ctx: ApiContext) -> None:
     try:
         ctx.console.release_presence()
@@ -118,20 +172,10 @@ async def ws_endpoint(ws: WebSocket) -> None:
     opened_s = time.monotonic()
     pusher = (asyncio.create_task(_pusher(ws, ctx, client, sent)) if role == "main"
               else None)
-    try:
-        while True:
-            message = await ws.receive()
-            if message["type"] == "websocket.disconnect":
-                break
-            raw = message.get("text")
-            if raw is None:  # a binary frame: not a command
-                await ws.close(code=1003, reason="text frames (JSON) only")
-                break
-            reply = await run_in_threadpool(ctx.executor.handle_message, raw, client)
-            await ws.send_text(json.dumps(reply, default=json_default))
-    except (WebSocketDisconnect, WebSocketDisconnected, RuntimeError):
-        pass  # the client went away, possibly while its reply was being sent
-    finally:
+    queue: asyncio.Queue = asyncio.Queue()
+    slots = asyncio.Semaphore(QUEUED_MAX)
+
+    async def end() -> None:
         if pusher is not None:
             ended = pusher.done()
             pusher.cancel()
@@ -149,3 +193,12 @@ async def ws_endpoint(ws: WebSocket) -> None:
                 await ws.close()
             except RuntimeError:
                 pass
+
+    # A task of its own: what was received is carried out, and only then presence released
+    # (a "stop" sent just before closing still stops), even if this endpoint is cancelled.
+    answerer = asyncio.create_task(_answer_then_end(ws, ctx, client, queue, slots, end))
+    try:
+        await _receive_into(ws, queue, slots)
+    finally:
+        queue.put_nowait(None)
+        await asyncio.shield(answerer)
