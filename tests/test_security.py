@@ -61,6 +61,7 @@ API_CALLS: dict[tuple[str, str], tuple[str, dict | None]] = {
     ("POST", "/api/stop/reset"): ("/api/stop/reset", None),
     ("POST", "/api/laser/arm"): ("/api/laser/arm", None),
     ("POST", "/api/laser/disarm"): ("/api/laser/disarm", None),
+    ("POST", "/api/control/release"): ("/api/control/release", None),
     ("POST", "/api/heartbeat"): ("/api/heartbeat", {"fire": False}),
     ("POST", "/api/mirror/recover"): ("/api/mirror/recover", None),
     ("GET", "/api/zones"): ("/api/zones", None),
@@ -430,6 +431,39 @@ def test_lease_is_released_at_once_when_the_websocket_closes(fresh):
     assert control == {"holder": None, "expires_in_s": None, "paused": False}
     assert r.status_code == 200, r.text
     assert c.get("/api/state", headers=b).json()["control"]["holder"] == "B"
+
+
+def test_a_client_gives_up_control_and_another_takes_it_at_once(fresh):
+    """``POST /api/control/release``: the holder's lease ends now, not 2 s after its last
+    command; a heartbeating holder's presence ends with it (STANDBY); a client that does not
+    hold the lease releases nothing, and the holder keeps it."""
+    c = fresh()
+    a = {**AUTH, "X-Client-Id": "A"}
+    b = {**AUTH, "X-Client-Id": "B"}
+    assert c.post("/api/clear", headers=a).status_code == 200  # A's 2 s command lease
+    t_cmd = time.monotonic()
+    r = c.post("/api/control/release", headers=b)
+    assert r.status_code == 200 and r.json()["released"] is False, r.text
+    assert r.json()["control"]["holder"] == "A"
+    assert c.post("/api/clear", headers=b).status_code == 409
+    r = c.post("/api/control/release", headers=a)
+    assert r.status_code == 200 and r.json() == {
+        "released": True, "control": {"holder": None, "expires_in_s": None, "paused": False}}
+    assert c.post("/api/clear", headers=b).status_code == 200
+    assert time.monotonic() - t_cmd < 2.0  # inside A's lease: only the release explains it
+    # A heartbeating, armed holder over the WebSocket: releasing drops the laser too.
+    with c.websocket_connect(f"/ws?token={TOKEN}&client=W") as ws:
+        assert c.post("/api/control/release", headers=b).json()["released"] is True
+        ws.send_json({"type": "heartbeat", "id": 1, "fire": False})
+        assert _reply(ws, 1)["ok"]
+        ws.send_json({"type": "arm", "id": 2})
+        assert _reply(ws, 2)["ok"]
+        assert c.get("/api/state", headers=b).json()["laser"] == "ready"
+        ws.send_json({"type": "control_release", "id": 3})
+        rep = _reply(ws, 3)
+        assert rep["ok"] and rep["result"]["released"] is True, rep
+        st = c.get("/api/state", headers=b).json()
+        assert st["laser"] == "standby" and st["control"]["holder"] is None, st
 
 
 def test_websocket_heartbeat_lease_blocks_http_clients(fresh):

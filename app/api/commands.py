@@ -90,6 +90,9 @@ COMMANDS: dict[str, CommandSpec] = {
                   kind="safe"),
     "disarm": _spec(None, "POST", "/api/laser/disarm", lambda c, _: c.disarm(), lease=False,
                     kind="safe"),
+    # Give up control (a script done, a page handing over); see CommandExecutor.execute.
+    "control_release": _spec(None, "POST", "/api/control/release", lambda c, _: None,
+                             lease=False, kind="safe"),
 }
 
 #: Reads the WebSocket also answers (no lease, no rate limit, not audited).
@@ -152,8 +155,12 @@ class CommandExecutor:
                     self.lease.claim(client, heartbeat=(name == "heartbeat"))
                 except LeaseHeld as exc:
                     raise CommandError(409, str(exc)) from exc
-            result = (spec.run(console, body, received_s=received_s)
-                      if name == "heartbeat" else spec.run(console, body))
+            if name == "heartbeat":
+                result = spec.run(console, body, received_s=received_s)
+            elif name == "control_release":
+                result = self.release_control(client)
+            else:
+                result = spec.run(console, body)
         except CommandError as exc:
             if name != "heartbeat" or self._audit_heartbeat(client, body, exc.status):
                 console.audit(client=client, command=name, args=args, ok=False,
@@ -163,6 +170,15 @@ class CommandExecutor:
             console.audit(client=client, command=name, args=args, ok=True, status=200,
                           result=json.dumps(result, default=json_default)[:500])
         return result
+
+    def release_control(self, client: str) -> dict:
+        """``client`` gives up the control lease, if it holds it, so another may take it at
+        once (not after the 2 s command lease); a heartbeating holder's presence ends with
+        it (laser STANDBY, as when its socket closes). ``{released, control}``."""
+        released = self.lease.release(client)
+        if released:
+            self.console.release_presence()
+        return {"released": released, "control": self.lease.to_json()}
 
     def _audit_heartbeat(self, client: str, body: BaseModel | None, status: int) -> bool:
         """Heartbeats (10 per second per page) are logged when ``fire`` or the answer

@@ -193,6 +193,11 @@ def heartbeat(body: HeartbeatIn, request: Request, ctx: Context) -> dict:
     return _run("heartbeat", request, ctx, body, received_s=time.monotonic())
 
 
+@_route("control_release", "Give up the control lease (others may take it at once)")
+def control_release(request: Request, ctx: Context) -> dict:
+    return _run("control_release", request, ctx)
+
+
 @_route("recover", "Move the mirror back to where the spot was last seen")
 def mirror_recover(request: Request, ctx: Context) -> dict:
     return _run("recover", request, ctx)

@@ -3,6 +3,7 @@ export const COMMANDS = Object.freeze({
   "arm": Object.freeze({ method: "POST", path: "/api/laser/arm", lease: true, kind: "command" }),
   "clear": Object.freeze({ method: "POST", path: "/api/clear", lease: true, kind: "command" }),
   "config": Object.freeze({ method: "PATCH", path: "/api/config", lease: true, kind: "command" }),
+  "control_release": Object.freeze({ method: "POST", path: "/api/control/release", lease: false, kind: "safe" }),
   "disarm": Object.freeze({ method: "POST", path: "/api/laser/disarm", lease: false, kind: "safe" }),
   "dose_clear": Object.freeze({ method: "DELETE", path: "/api/dose", lease: true, kind: "command" }),
   "dose_set": Object.freeze({ method: "PATCH", path: "/api/dose", lease: true, kind: "command" }),

@@ -313,8 +313,11 @@ def reset_console(server: ConsoleServer) -> None:
             pass
         if not _spot_seen(server):
             server.restart()
+    # Hand control over at once: else the page waits out the harness's 2 s command lease.
+    server.post("/api/control/release")
     st = server.get("/api/state")
     assert st["faults"] == [] and st["laser"] == "standby" and st["zones"] == [], st
+    assert st["control"]["holder"] is None, st["control"]
 
 
 @pytest.fixture
@@ -458,8 +461,8 @@ def page_client(pg) -> str:
 
 
 def wait_in_control(pg, timeout_ms: int = 15_000) -> None:
-    """Until the page holds the control lease (its heartbeats take it once the harness's
-    2 s command lease from the reset has lapsed) and no longer shows the watching banner."""
+    """Until the page holds the control lease (its heartbeats take it: the reset gave the
+    harness's up) and no longer shows the watching banner."""
     try:
         pg.wait_for_function(
             """() => {
