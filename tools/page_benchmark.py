@@ -1,6 +1,6 @@
 """The console page in a real browser: heartbeat gaps at the server, pane and plot rates.
 
-    python -m tools.page_benchmark [--seconds 20] [--busy 0,1] [--no-viser]
+    python -m tools.page_benchmark [--seconds 20] [--busy 0,1] [--no-viser] [--loop-process]
 
 Starts ``python -m app`` (simulated stereo bench, 3D view embedded as the page shows it by
 default, normal priority, recording to a temporary file) and Debian's headless Chromium
@@ -120,7 +120,7 @@ def _phase(pg, client: httpx.Client, seconds: float, busy: int) -> dict:
 
 
 def run(seconds: float = 20.0, *, busy_levels: Sequence[int] = (0, 1),
-        viser: bool = True) -> dict:
+        viser: bool = True, loop_process: bool = False) -> dict:
     from playwright.sync_api import sync_playwright
 
     port, vport = free_port(), free_port()
@@ -129,6 +129,7 @@ def run(seconds: float = 20.0, *, busy_levels: Sequence[int] = (0, 1),
     cmd = [sys.executable, "-m", "app", "--port", str(port), f"--token={token}",
            "--db", str(Path(tmp.name) / "bench.sqlite")]
     cmd += ["--viser-port", str(vport)] if viser else ["--no-viser"]
+    cmd += ["--loop-process"] if loop_process else []
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
@@ -168,6 +169,7 @@ def run(seconds: float = 20.0, *, busy_levels: Sequence[int] = (0, 1),
             finally:
                 browser.close()
         return {"seconds_per_phase": seconds, "viser_embedded": viser,
+                "loop": "own process" if loop_process else "in the web process",
                 "chromium": "headless, software WebGL", "phases": phases}
     finally:
         client.close()
@@ -186,6 +188,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--busy", default="0,1",
                     help="comma-separated numbers of busy processes, one phase each")
     ap.add_argument("--no-viser", action="store_true", help="without the 3D view")
+    ap.add_argument("--loop-process", action="store_true",
+                    help="the console's servo loop in its own process (python -m app "
+                         "--loop-process)")
     args = ap.parse_args(argv)
     try:
         levels = [int(x) for x in args.busy.split(",") if x.strip()]
@@ -193,7 +198,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error("--busy must be comma-separated integers, e.g. 0,1")
     if not args.seconds > 0 or not levels or min(levels) < 0:
         ap.error("--seconds must be positive and --busy non-negative integers")
-    print(json.dumps(run(args.seconds, busy_levels=levels, viser=not args.no_viser),
+    print(json.dumps(run(args.seconds, busy_levels=levels, viser=not args.no_viser,
+                         loop_process=args.loop_process),
                      indent=2, allow_nan=False))
     return 0
 
