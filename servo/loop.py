@@ -520,7 +520,8 @@ class ServoLoop:
         now_s = self.clock()
         if received_s is None:
             at_s = now_s
-        elif not isinstance(received_s, (int, float)) or not math.isfinite(received_s):
+        elif isinstance(received_s, bool) or not isinstance(received_s, (int, float)) \
+                or not math.isfinite(received_s):
             raise ValueError(f"received_s must be a finite time (s), got {received_s!r}")
         else:
             at_s = min(float(received_s), now_s)

@@ -811,6 +811,6 @@ def test_presence_runs_from_a_heartbeats_arrival_not_from_when_it_was_applied(ca
     loop.heartbeat(False, received_s=loop.clock() + 10.0)
     now_s = loop.clock()
     assert loop.interlock.presence(now_s + 0.3) and not loop.interlock.presence(now_s + 0.31)
-    for bad in (math.nan, math.inf, "soon"):
+    for bad in (math.nan, math.inf, "soon", True):
         with pytest.raises(ValueError, match="received_s"):
             loop.heartbeat(True, received_s=bad)
