@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import dataclass, fields
@@ -121,7 +121,7 @@ class ConsoleOptions:
     learn_background: Literal["auto", "on", "off"] = "auto"
 
 
-def records_since(records, since_s: float | None) -> list[Telemetry]:
+def records_since(records: Iterable[Telemetry], since_s: float | None) -> list[Telemetry]:
     """The records (oldest first) made after ``since_s`` (bench time, s); all when None."""
     if since_s is None:
         return list(records)

@@ -32,27 +32,59 @@ from .models import (
     ZoneRef,
 )
 
-__all__ = ["COMMANDS", "READS", "CommandExecutor", "CommandSpec", "RateKind"]
+__all__ = ["COMMANDS", "READS", "CommandCall", "CommandExecutor", "CommandSpec", "RateKind",
+           "release_control"]
 
 RateKind = Literal["command", "heartbeat", "safe", "read"]
 
 
+Method = Literal["GET", "POST", "PATCH", "DELETE"]
+
+
+@dataclass(frozen=True)
+class CommandCall:
+    """Who sent a command, when it reached the server (``time.monotonic``; None: now) and
+    the control lease: what a command may need besides the console and its body."""
+
+    client: str
+    received_s: float | None
+    lease: ControlLease
+
+
+Run = Callable[[Console, Any, CommandCall], Any]
+
+
 @dataclass(frozen=True)
 class CommandSpec:
-    """One command: body model, lease, rate kind and REST route."""
+    """One command: body model, lease, rate kind, REST route and what it runs."""
 
     body: type[BaseModel] | None
     lease: bool
     kind: RateKind
-    method: Literal["GET", "POST", "PATCH", "DELETE"]
+    method: Method
     path: str
-    run: Callable[[Console, Any], Any]
+    run: Run
 
 
-def _spec(body: type[BaseModel] | None, method: Literal["GET", "POST", "PATCH", "DELETE"],
-          path: str, run: Callable[[Console, Any], Any], *, lease: bool = True,
-          kind: RateKind = "command") -> CommandSpec:
+def _call_spec(body: type[BaseModel] | None, method: Method, path: str, run: Run, *,
+               lease: bool = True, kind: RateKind = "command") -> CommandSpec:
     return CommandSpec(body=body, lease=lease, kind=kind, method=method, path=path, run=run)
+
+
+def _spec(body: type[BaseModel] | None, method: Method, path: str,
+          run: Callable[[Console, Any], Any], **kw: Any) -> CommandSpec:
+    """A command that needs only the console and its body (most of them)."""
+    return _call_spec(body, method, path, lambda c, b, _call: run(c, b), **kw)
+
+
+def release_control(console: Console, lease: ControlLease, client: str) -> dict:
+    """``client`` gives up the control lease, if it holds it, so another may take it at once
+    (not after the 2 s command lease); the holder's presence ends with it (laser STANDBY),
+    as when its socket closes. ``{released, control}``."""
+    released = lease.release(client)
+    if released:
+        console.release_presence()
+    return {"released": released, "control": lease.to_json()}
 
 
 COMMANDS: dict[str, CommandSpec] = {
@@ -75,10 +107,9 @@ COMMANDS: dict[str, CommandSpec] = {
     "clear": _spec(None, "POST", "/api/clear", lambda c, _: c.clear()),
     "undo": _spec(None, "POST", "/api/undo", lambda c, _: c.undo()),
     "arm": _spec(None, "POST", "/api/laser/arm", lambda c, _: c.arm()),
-    # received_s: when it reached the server (see CommandExecutor.execute).
-    "heartbeat": _spec(HeartbeatIn, "POST", "/api/heartbeat",
-                       lambda c, b, received_s=None: c.heartbeat(b.fire, received_s=received_s),
-                       kind="heartbeat"),
+    "heartbeat": _call_spec(HeartbeatIn, "POST", "/api/heartbeat",
+                            lambda c, b, call: c.heartbeat(b.fire, received_s=call.received_s),
+                            kind="heartbeat"),
     "reset": _spec(None, "POST", "/api/stop/reset", lambda c, _: c.reset()),
     "zone_add": _spec(ZoneIn, "POST", "/api/zones", lambda c, b: c.add_zone(b.camera, b.points)),
     "zone_delete": _spec(ZoneRef, "DELETE", "/api/zones/{zone}",
@@ -90,9 +121,10 @@ COMMANDS: dict[str, CommandSpec] = {
                   kind="safe"),
     "disarm": _spec(None, "POST", "/api/laser/disarm", lambda c, _: c.disarm(), lease=False,
                     kind="safe"),
-    # Give up control (a script done, a page handing over); see CommandExecutor.execute.
-    "control_release": _spec(None, "POST", "/api/control/release", lambda c, _: None,
-                             lease=False, kind="safe"),
+    # Give up control (a script done, a page handing over).
+    "control_release": _call_spec(None, "POST", "/api/control/release",
+                                  lambda c, _, call: release_control(c, call.lease, call.client),
+                                  lease=False, kind="safe"),
 }
 
 #: Reads the WebSocket also answers (no lease, no rate limit, not audited).
@@ -155,12 +187,7 @@ class CommandExecutor:
                     self.lease.claim(client, heartbeat=(name == "heartbeat"))
                 except LeaseHeld as exc:
                     raise CommandError(409, str(exc)) from exc
-            if name == "heartbeat":
-                result = spec.run(console, body, received_s=received_s)
-            elif name == "control_release":
-                result = self.release_control(client)
-            else:
-                result = spec.run(console, body)
+            result = spec.run(console, body, CommandCall(client, received_s, self.lease))
         except CommandError as exc:
             if name != "heartbeat" or self._audit_heartbeat(client, body, exc.status):
                 console.audit(client=client, command=name, args=args, ok=False,
@@ -170,15 +197,6 @@ class CommandExecutor:
             console.audit(client=client, command=name, args=args, ok=True, status=200,
                           result=json.dumps(result, default=json_default)[:500])
         return result
-
-    def release_control(self, client: str) -> dict:
-        """``client`` gives up the control lease, if it holds it, so another may take it at
-        once (not after the 2 s command lease); a heartbeating holder's presence ends with
-        it (laser STANDBY, as when its socket closes). ``{released, control}``."""
-        released = self.lease.release(client)
-        if released:
-            self.console.release_presence()
-        return {"released": released, "control": self.lease.to_json()}
 
     def _audit_heartbeat(self, client: str, body: BaseModel | None, status: int) -> bool:
         """Heartbeats (10 per second per page) are logged when ``fire`` or the answer

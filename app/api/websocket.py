@@ -25,12 +25,14 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import Literal, get_args
 
+import anyio
 from fastapi import APIRouter, WebSocket
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect, WebSocketDisconnected, WebSocketState
 
 from ..control import check_client_id
 from ..runtime import CommandError
+from .commands import release_control
 from .dependencies import ApiContext, context_of
 from .jsonutil import json_default
 from .security import origin_allowed, token_from, token_matches
@@ -141,9 +143,9 @@ async def _answer_then_end(ws: WebSocket, ctx: ApiContext, client: str,
         await end()
 
 
-def _release_presence(ctx: ApiContext) -> None:
+def _release_control(ctx: ApiContext, client: str) -> None:
     try:
-        ctx.console.release_presence()
+        release_control(ctx.console, ctx.executor.lease, client)
     except CommandError:
         pass  # shutting down
 
@@ -186,19 +188,20 @@ async def ws_endpoint(ws: WebSocket) -> None:
                             "ended" if ended else "not ended")
         # The operator's page (or its heartbeat worker) is gone: do not wait for the
         # heartbeat timeout.
-        if ctx.executor.lease.release(client):
-            await run_in_threadpool(_release_presence, ctx)
+        await run_in_threadpool(_release_control, ctx, client)
         if ws.client_state == WebSocketState.CONNECTED:
             try:
                 await ws.close()
             except RuntimeError:
                 pass
 
-    # A task of its own: what was received is carried out, and only then presence released
-    # (a "stop" sent just before closing still stops), even if this endpoint is cancelled.
     answerer = asyncio.create_task(_answer_then_end(ws, ctx, client, queue, slots, end))
     try:
         await _receive_into(ws, queue, slots)
     finally:
         queue.put_nowait(None)
-        await asyncio.shield(answerer)
+        # What was received is carried out, and only then the lease and presence released
+        # (a "stop" sent just before closing still stops), before this endpoint returns,
+        # even when it is cancelled (a test client closing, a server shutting down).
+        with anyio.CancelScope(shield=True):
+            await answerer
