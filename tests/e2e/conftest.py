@@ -18,8 +18,9 @@
   ``page`` then use its console for that module, the other modules the default one.
 - ``page`` (per test): a fresh 1280x800 context on the console page in its default layout
   (the real viser 3D view embedded), collecting console errors, ready once the page holds
-  the control lease (its presence worker heartbeats every 100 ms); a full-page screenshot
-  goes to ``artifacts/e2e/<test-name>.png`` afterwards (unless the test closed the page).
+  the control lease (its presence worker heartbeats every 100 ms); when the test failed
+  (or failed as expected), a full-page screenshot goes to ``artifacts/e2e/<test-name>.png``
+  afterwards (unless the test closed the page).
 - ``busy_core``: another process keeps one core busy for the test's duration.
 
 The console runs at normal priority, as a user runs it, and no test is retried: a test
@@ -385,7 +386,7 @@ def page_errors() -> PageErrors:
 @pytest.fixture
 def page(request, browser, server: ConsoleServer, artifacts_dir: Path, page_errors: PageErrors):
     """The console page in its default layout (3D view embedded), loaded with the token;
-    screenshot saved afterwards."""
+    a screenshot saved afterwards if the test did not pass."""
     context = browser.new_context(viewport={"width": 1280, "height": 800})
     pg = context.new_page()
     pg.set_default_timeout(15_000)
@@ -406,10 +407,28 @@ def page(request, browser, server: ConsoleServer, artifacts_dir: Path, page_erro
     finally:
         name = re.sub(r"[^A-Za-z0-9_.-]+", "_", request.node.name)
         try:
-            if not pg.is_closed():
+            if not pg.is_closed() and _did_not_pass(request.node):
                 save_screenshot(pg, artifacts_dir / f"{name}.png")
         finally:
             context.close()
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_runtest_makereport(item, call):
+    """Keep each phase's report on the test, for the ``page`` fixture's tear-down."""
+    report = yield
+    setattr(item, f"_report_{report.when}", report)
+    return report
+
+
+def _did_not_pass(item) -> bool:
+    """Whether the test's set-up or body failed, or failed as expected (an xfail): only
+    then is its page's screenshot worth the second a full-page one takes."""
+    for when in ("setup", "call"):
+        report = getattr(item, f"_report_{when}", None)
+        if report is not None and (report.failed or hasattr(report, "wasxfail")):
+            return True
+    return False
 
 
 def save_screenshot(pg, path: Path) -> None:

@@ -1,7 +1,8 @@
 """Browser tests of the surgeon console: the real app in a subprocess, driven through Chromium.
 
-Run: ``.venv/bin/python -m pytest tests/e2e -m e2e -v`` (about a minute). A full-page
-screenshot of every test goes to ``artifacts/e2e/<test-name>.png``, the console's output to
+Run: ``.venv/bin/python -m pytest tests/e2e -m e2e -v`` (a few minutes). A full-page
+screenshot of every test that did not pass goes to ``artifacts/e2e/<test-name>.png`` (and
+a few tests save one of a state they reach), the console's output to
 ``artifacts/e2e/console.log``. Chromium must be at /usr/bin/chromium (Debian package).
 
 Spot positions are in left-image pixels; targets and paths were chosen where the stereo
