@@ -121,6 +121,15 @@ def _mirror_still(console: Console, duration_s: float = 0.2) -> None:
     np.testing.assert_allclose(console.bench.driver.angles_rad, q0, atol=2e-6)
 
 
+def _wait_for_fault(console: Console, since_iteration: int, timeout_s: float = 2.0) -> None:
+    """Wait until a fault is latched and the record of the step that latched it is in the
+    history: the loop latches the fault during its step and publishes the step's record
+    after it, so under load the record can come a moment later (seen in CI)."""
+    wait_for(lambda: console.loop.faults, timeout_s, "fault")
+    wait_for(lambda: any(t.faults for t in _records_from(console, since_iteration)), 2.0,
+             "the record of the step that latched the fault")
+
+
 def _inject(console: Console, fn) -> int:
     """Run ``fn`` in the loop thread between two steps; returns the next step's iteration."""
     def run():
@@ -154,7 +163,7 @@ def test_occluded_spot_one_frame_holds_two_frames_latch(console):
     with Presence(console):
         _emitting_on_target(console)
         i0 = _inject(console, lambda: console.bench.occluded.add("right"))
-        wait_for(lambda: console.loop.faults, 2.0, "fault")
+        _wait_for_fault(console, i0 - 5)
         recs = _records_from(console, i0 - 5)
     by_it = {t.iteration: t for t in recs}
     assert by_it[i0 - 1].laser == "emitting"
@@ -173,7 +182,7 @@ def test_frozen_camera_is_a_stale_frame_fault(console, client):
     with Presence(console):
         _emitting_on_target(console)
         i0 = _inject(console, lambda: console.bench.frozen.add("right"))
-        wait_for(lambda: console.loop.faults, 2.0, "fault")
+        _wait_for_fault(console, i0 - 2)
         recs = _records_from(console, i0 - 2)
     i_fault = next(t.iteration for t in recs if t.faults)
     # The frame grabbed at step i0 - 1 is the last fresh one; its age grows by one period per
@@ -201,11 +210,7 @@ def test_saturated_mirror_is_a_fault_and_the_clamp_holds(console):
             console.bench.driver.angle_limit_rad = lim["rad"]
         i0 = _inject(console, tighten)
         limit = lim["rad"]
-        wait_for(lambda: console.loop.faults, 5.0, "fault")
-        # The loop latches the fault during its step and publishes the step's record after
-        # it: under load the record can come a moment later (seen in CI).
-        wait_for(lambda: any(t.faults for t in _records_from(console, i0)), 2.0,
-                 "the record of the step that latched the fault")
+        _wait_for_fault(console, i0, 5.0)
         recs = _records_from(console, i0)
     i_fault = next(t.iteration for t in recs if t.faults)
     _assert_safe_from(recs, i_fault, "mirror_limit")
@@ -222,7 +227,7 @@ def test_non_finite_spot_trips_in_the_same_step(console):
         real = console.loop._detect
         i0 = _inject(console, lambda: setattr(
             console.loop, "_detect", lambda c, img: nan_spot if c == "left" else real(c, img)))
-        wait_for(lambda: console.loop.faults, 2.0, "fault")
+        _wait_for_fault(console, i0 - 2)
         recs = _records_from(console, i0 - 2)
     _assert_safe_from(recs, i0, "non_finite")
     assert {t.iteration: t for t in recs}[i0 - 1].laser == "emitting"
@@ -310,7 +315,7 @@ def test_a_failing_camera_is_an_internal_error_fault(console):
     with Presence(console):
         _emitting_on_target(console)
         i0 = _inject(console, lambda: setattr(console.loop, "_detect", broken))
-        wait_for(lambda: console.loop.faults, 2.0, "fault")
+        _wait_for_fault(console, i0 - 2)
         recs = _records_from(console, i0 - 2)
     _assert_safe_from(recs, i0, "internal_error")
     assert "camera link down" in console.loop.faults[0].message
