@@ -27,7 +27,12 @@ Scheduling
     none; what was obtained is in ``GET /api/state`` as ``loop_process.priority``. The
     loop thread itself then goes one priority higher: at equal priority a ``SCHED_FIFO``
     thread is never preempted by another, and the JPEG encoder and the simulated cameras'
-    renderer can keep both cores for milliseconds. Linux throttles real-time threads to
+    renderer can keep both cores for milliseconds. (The loop thread alone at ``SCHED_FIFO``,
+    the others at normal priority, was tried on 2026-12-22 and is worse: the loop then waits
+    for the GIL behind a normal-priority thread that the OS took off the CPU. Loop benchmark
+    with one core busy and the page open, 15 s: 385-404 steps/s, p99 step interval
+    19-21 ms, against 483 steps/s and 8.6 ms, and the page's heartbeats no closer together,
+    p99 279-332 / max 414-495 ms against 233 / 334 ms.) Linux throttles real-time threads to
     95 % of the CPU, so a runaway loop cannot lock the machine. Start-up objects are
     frozen out of the garbage collector's scans (``gc.freeze``) and full collections are
     made rare (:data:`GC_FULL_EVERY`): with one core busy, p99 step interval 3.8 ms and
