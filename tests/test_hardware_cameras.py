@@ -214,6 +214,21 @@ def test_opencv_camera_reports_what_it_got(tmp_path):
         cam.close()
 
 
+def test_opencv_camera_returns_its_last_frame_then_reports_the_stop(tmp_path):
+    """A device that stops (here a video's end, read as fast as it decodes) after a frame
+    nobody read yet: that frame is returned first, then the stop is an error."""
+    cam = OpenCVCamera(str(write_video(tmp_path / "v.avi", n=5)), api="any")
+    try:
+        cam._thread.join(timeout=10.0)  # the grab thread ends at the video's end
+        assert not cam._thread.is_alive()
+        f = cam.read(0.1)
+        assert f is not None and f.seq == 4  # the last of the 5 frames, not lost
+        with pytest.raises(RuntimeError, match="delivered no frame"):
+            cam.read(0.1)
+    finally:
+        cam.close()
+
+
 def test_opencv_camera_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="device"):
         OpenCVCamera("/dev/video-none")

@@ -312,15 +312,19 @@ class OpenCVCamera:
         return self._size_px
 
     def read(self, timeout_s: float) -> Frame | None:
-        """The newest frame not returned before, waiting at most ``timeout_s``."""
+        """The newest frame not returned before, waiting at most ``timeout_s``.
+
+        Raises RuntimeError once the device stopped delivering (unplugged, end of a video
+        file); a frame it delivered before that and nobody read yet is returned first: it
+        was captured before the failure, and the next call raises."""
         deadline_s = time.monotonic() + max(0.0, float(timeout_s))
         with self._cond:
             while True:
-                if self._error is not None:
-                    raise RuntimeError(f"device {self._device!r}: {self._error}")
                 if self._latest is not None and self._latest.seq > self._returned_seq:
                     self._returned_seq = self._latest.seq
                     return self._latest
+                if self._error is not None:
+                    raise RuntimeError(f"device {self._device!r}: {self._error}")
                 left_s = deadline_s - time.monotonic()
                 if left_s <= 0:
                     return None
