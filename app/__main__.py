@@ -38,6 +38,7 @@ from servo.sim.motion import MOTION_PRESETS, amplitude_problem
 
 from .api import DEFAULT_HOSTS, create_app
 from .loop_process import LoopProcessError, LoopProcessSpec, RemoteConsole
+from .presence_socket import PresenceSocketSpec
 from .runtime import CommandError, Console, ConsoleOptions
 
 log = logging.getLogger("laser-console")
@@ -80,6 +81,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--loop-watchdog-ms", type=float, default=None,
                     help="with --loop-process: declare it hung after this long without a step "
                          "(default 1000 ms; a late step latches loop_overrun from 100 ms)")
+    ap.add_argument("--presence-port", type=int, default=0, metavar="PORT",
+                    help="with --loop-process: the port of its presence socket, which takes "
+                         "the page's heartbeats (default 0: any free port, in /api/info)")
     ap.add_argument("--specular", action="store_true",
                     help="render specular highlights on the simulated tissue (--bench sim)")
     ap.add_argument("--tissue-motion", choices=list(MOTION_PRESETS),
@@ -125,7 +129,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                     help="extra Host header value to accept (DNS-rebinding allowlist; the "
                          "bind address and localhost are always accepted)")
     args = ap.parse_args(argv)
-    for name in ("port", "viser_port"):
+    for name in ("port", "viser_port", "presence_port"):
         p = getattr(args, name)
         if not 0 <= p <= 65535:
             ap.error(f"--{name.replace('_', '-')} must be a port number (0-65535)")
@@ -248,12 +252,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         power_w=args.power_w, spot_diameter_mm=args.spot_diameter_mm,
         max_fluence_j_cm2=args.max_fluence_j_cm2, tissue_tracking=args.tissue_tracking,
         learn_background=args.learn_background)
+    hosts = list(DEFAULT_HOSTS) + [args.host] + list(args.allowed_host)
     if not args.loop_process:
         console = Console(options, bench=_open(args))
     else:
+        # The page's heartbeats go straight to the loop process (app.presence_socket).
+        presence = PresenceSocketSpec(host=args.host, port=args.presence_port, token=token,
+                                      web_port=args.port, allowed_hosts=tuple(hosts))
         console = RemoteConsole(
             LoopProcessSpec(options, bench=args.bench, sim=_sim_options(args),
-                            fifo_priority=args.loop_priority),
+                            fifo_priority=args.loop_priority, presence=presence),
             watchdog_s=None if args.loop_watchdog_ms is None else args.loop_watchdog_ms * 1e-3)
         try:
             console.start()  # the bench is opened in the loop process
@@ -272,7 +280,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                          on_target=lambda X: target_from_3d(console, X))
         shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
         viser_url = f"http://{shown}:{view.port}"
-    hosts = list(DEFAULT_HOSTS) + [args.host] + list(args.allowed_host)
     if args.host in ("0.0.0.0", "::"):
         log.warning("binding all interfaces: only Host headers in %s are accepted; add the "
                     "machine's name or address with --allowed-host", sorted(set(hosts)))

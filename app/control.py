@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 from fastapi import HTTPException
 
-__all__ = ["BodySizeLimit", "ControlLease", "LeaseHeld", "RateLimiter", "check_client_id"]
+__all__ = ["BodySizeLimit", "CommandLimits", "ControlLease", "LeaseHeld", "RateLimiter",
+           "check_client_id"]
 
 _CLIENT_RE = re.compile(r"^[A-Za-z0-9._@:\-]{1,64}$")
 
@@ -165,6 +166,16 @@ class ControlLease:
                 return {"holder": None, "expires_in_s": None, "paused": False}
             return {"holder": reserved[0], "expires_in_s": round(reserved[1], 3),
                     "paused": True}
+
+
+@dataclass(frozen=True)
+class CommandLimits:
+    """The command executor's limits: a token bucket of ``rate_hz`` sustained and ``burst``
+    at once per client and rate kind, and the largest WebSocket message (bytes)."""
+
+    rate_hz: float = 50.0
+    burst: int = 100
+    max_message_bytes: int = 256 * 1024
 
 
 class RateLimiter:

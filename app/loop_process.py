@@ -8,11 +8,16 @@ the surface of the Console the API uses; every call is a message on a pipe, answ
 the child's Console answered it, so a command is still answered after the step that applied
 it was published.
 
-Not the default yet (issue 11 is open): with the loop process at ``SCHED_FIFO`` the loop
-keeps its period far better (see README, "The servo loop process"), but the web process,
-at normal priority, then shares one core with the browser, and in the browser tests the
-page's heartbeats reached the loop 430-760 ms apart (presence lapses) where the in-process
-console saw up to ~330 ms.
+The command executor (rate limits, the control lease, audit; :mod:`app.api.commands`)
+runs in the child too, and so does the page's presence link: the child serves its own
+presence WebSocket (:mod:`app.presence_socket`), so that the heartbeats, the one signal
+with a deadline, reach the loop without the web process, which runs at normal priority and
+shares the machine with the browser. (Through the web process they reached the loop
+430-760 ms apart in the browser tests, seconds apart at worst.) The web side's commands
+reach the same executor as one call each (:class:`app.api.remote.RemoteExecutor`).
+
+Not the default yet (issue 11 is open): see README, "The servo loop process", for what it
+measures and what is still missing.
 
 Why a process: in one interpreter the loop shares the GIL with the web server's threads.
 When the machine is loaded (a browser rendering the 3D view in software, another job), the
@@ -78,11 +83,15 @@ import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from servo.loop import Telemetry
 
+from .control import CommandLimits
 from .runtime import CommandError, ConsoleOptions, records_since
+
+if TYPE_CHECKING:
+    from .presence_socket import PresenceSocketSpec
 
 __all__ = ["LoopProcessError", "LoopProcessSpec", "RemoteConsole", "raise_priority"]
 
@@ -131,12 +140,18 @@ class LoopProcessSpec:
     sim : the simulated scene's options (``bench="sim"`` only;
         :func:`servo.assemble.sim_bench`: specular, tissue_motion, ...).
     fifo_priority : the ``SCHED_FIFO`` priority to ask for (1-99); 0 asks for none.
+    commands : the per-client rate limits and the message size limit of the command
+        executor, which runs in the child with the control lease (see :class:`RemoteExecutor`).
+    presence : the child's own presence WebSocket (:mod:`app.presence_socket`); None: none
+        (heartbeats then come only through the web process).
     """
 
     options: ConsoleOptions
     bench: str = "sim"
     sim: dict = field(default_factory=dict)
     fifo_priority: int = 10
+    commands: CommandLimits = field(default_factory=CommandLimits)
+    presence: PresenceSocketSpec | None = None
 
 
 def raise_priority(fifo_priority: int = 10) -> str:
@@ -235,6 +250,18 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
     publish()
     if priority.startswith("SCHED_FIFO"):
         priority = _raise_loop_thread(console, spec.fifo_priority + 1) or priority
+    executor = _executor(console, spec)
+    presence = None
+    if spec.presence is not None:  # its threads inherit the process's priority
+        from .presence_socket import PresenceSocket
+
+        try:
+            presence = PresenceSocket(executor, spec.presence).start()
+        except OSError as exc:
+            conn.send(("failed", f"the presence socket cannot listen on "
+                                 f"{spec.presence.host}:{spec.presence.port}: {exc}"))
+            console.stop()
+            return
     # Garbage collection under control: what start-up made leaves the collector's scans,
     # and full collections (15-29 ms pauses of this process, measured) come 100 times
     # less often; the young generations are collected as usual (about 1 ms).
@@ -243,10 +270,13 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
     conn.send(("ready", {
         "calibration": console.calibration,
         "size_px": console.size_px, "safety": console.safety, "rig": console.opened.rig,
-        "bench_name": console.bench.name, "priority": priority, "pid": os.getpid()}))
+        "bench_name": console.bench.name, "priority": priority, "pid": os.getpid(),
+        "presence_port": None if presence is None else presence.port}))
     try:
-        _serve(conn, console, records)
+        _serve(conn, console, records, executor)
     finally:
+        if presence is not None:
+            presence.close()
         console.stop()
         try:
             conn.send(("stopped", None))
@@ -254,7 +284,21 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
             pass
 
 
-def _serve(conn, console, records: deque) -> None:
+def _executor(console, spec: LoopProcessSpec):
+    """The command executor of the loop process: rate limits, the control lease, audit. It
+    is here, not in the web process, so that the presence socket's heartbeats and the web
+    side's commands meet one lease without crossing the pipe (:class:`RemoteExecutor`)."""
+    from .api.commands import CommandExecutor
+    from .control import ControlLease
+
+    limits = spec.commands
+    return CommandExecutor(
+        console, lease=ControlLease(heartbeat_timeout_s=console.safety.heartbeat_timeout_s),
+        rate_hz=limits.rate_hz, burst=limits.burst,
+        max_message_bytes=limits.max_message_bytes)
+
+
+def _serve(conn, console, records: deque, executor) -> None:
     """Answer the web side's calls, and stream the telemetry records to it.
 
     The web process keeps its own copy of the recent records (``history``): pickling the
@@ -297,8 +341,14 @@ def _serve(conn, console, records: deque) -> None:
             except (OSError, ValueError):
                 pass  # the parent is gone: the receive side ends
 
+    executor_calls = {"execute": executor.execute, "control_json": executor.lease.to_json,
+                      "release_lease": executor.lease.release}
+
     def run(call_id: int, name: str, args: tuple, kwargs: dict) -> None:
         try:
+            if name in executor_calls:
+                reply(call_id, True, executor_calls[name](*args, **kwargs))
+                return
             attr = getattr(console, name)
             reply(call_id, True, attr if name in _PROPERTIES else attr(*args, **kwargs))
         except BaseException as exc:  # noqa: BLE001 - every failure goes back to the caller
@@ -314,7 +364,8 @@ def _serve(conn, console, records: deque) -> None:
             if msg[0] == "stop":
                 return
             _, call_id, name, args, kwargs = msg
-            if name not in _METHODS and name not in _PROPERTIES:
+            if name not in _METHODS and name not in _PROPERTIES and \
+                    name not in executor_calls:
                 reply(call_id, False, AttributeError(f"not a console call: {name!r}"))
             elif name in _BLOCKING:
                 waits.submit(run, call_id, name, args, kwargs)
@@ -361,6 +412,7 @@ class RemoteConsole:
         self._conn = None
         self.priority = "not started"
         self.pid: int | None = None
+        self.presence_port: int | None = None  # the child's presence socket, when it has one
         self.watchdog_s = watchdog_s
         self.max_step_gap_s = 0.0  # the longest time without a step the watcher saw
         # The recent records, streamed by the child (see _serve): the same window as the
@@ -404,6 +456,7 @@ class RemoteConsole:
         self.bench_name = info["bench_name"]
         self.priority = info["priority"]
         self.pid = info["pid"]
+        self.presence_port = info["presence_port"]
         if self._watchdog_s is None:
             self.watchdog_s = HANG_S
         self._reader = threading.Thread(target=self._read, name="loop-rpc", daemon=True)
@@ -600,6 +653,28 @@ class RemoteConsole:
         if self._dead is not None:
             return [self._dead]
         return self._call("warnings", *args, **kwargs)
+
+    # -- the command executor (in the child, with the control lease) --------------------------
+    def execute_command(self, name: str, client: str, body: Any, *,
+                        received_s: float | None = None) -> Any:
+        """Run command ``name`` through the child's executor (rate limit, lease, run, audit;
+        :meth:`app.api.commands.CommandExecutor.execute`)."""
+        return self._call("execute", name, client, body, received_s=received_s)
+
+    def control_json(self) -> dict:
+        """The control lease (``{holder, expires_in_s, paused}``); nobody's once the loop
+        process is gone."""
+        if self._dead is None:
+            try:
+                return self._call("control_json")
+            except CommandError:
+                if self._dead is None:
+                    raise
+        return {"holder": None, "expires_in_s": None, "paused": False}
+
+    def release_lease(self, client: str) -> bool:
+        """``client`` gives up the lease (True if it held it)."""
+        return False if self._dead is not None else self._call("release_lease", client)
 
     def release_presence(self) -> None:
         if self._dead is None:

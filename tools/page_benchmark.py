@@ -1,6 +1,7 @@
 """The console page in a real browser: heartbeat gaps at the server, pane and plot rates.
 
     python -m tools.page_benchmark [--seconds 20] [--busy 0,1] [--no-viser] [--loop-process]
+                                   [--loop-priority N]
 
 Starts ``python -m app`` (simulated stereo bench, 3D view embedded as the page shows it by
 default, normal priority, recording to a temporary file) and Debian's headless Chromium
@@ -120,7 +121,8 @@ def _phase(pg, client: httpx.Client, seconds: float, busy: int) -> dict:
 
 
 def run(seconds: float = 20.0, *, busy_levels: Sequence[int] = (0, 1),
-        viser: bool = True, loop_process: bool = False) -> dict:
+        viser: bool = True, loop_process: bool = False,
+        loop_priority: int | None = None) -> dict:
     from playwright.sync_api import sync_playwright
 
     port, vport = free_port(), free_port()
@@ -130,6 +132,7 @@ def run(seconds: float = 20.0, *, busy_levels: Sequence[int] = (0, 1),
            "--db", str(Path(tmp.name) / "bench.sqlite")]
     cmd += ["--viser-port", str(vport)] if viser else ["--no-viser"]
     cmd += ["--loop-process"] if loop_process else []
+    cmd += [] if loop_priority is None else ["--loop-priority", str(loop_priority)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
@@ -166,10 +169,14 @@ def run(seconds: float = 20.0, *, busy_levels: Sequence[int] = (0, 1),
                                      "return d.control && d.control.holder === d.clientId; }",
                                      timeout=20_000)
                 phases = [_phase(pg, client, seconds, b) for b in busy_levels]
+                endpoint = pg.evaluate("window.consoleDebug.state().heartbeats.endpoint")
             finally:
                 browser.close()
+        process = client.get("/api/state").json().get("loop_process") or {}
         return {"seconds_per_phase": seconds, "viser_embedded": viser,
                 "loop": "own process" if loop_process else "in the web process",
+                "loop_priority": process.get("priority", "normal (in-process)"),
+                "heartbeats_to": endpoint,
                 "chromium": "headless, software WebGL", "phases": phases}
     finally:
         client.close()
@@ -191,6 +198,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--loop-process", action="store_true",
                     help="the console's servo loop in its own process (python -m app "
                          "--loop-process)")
+    ap.add_argument("--loop-priority", type=int, default=None, metavar="N",
+                    help="with --loop-process: its SCHED_FIFO priority (0: normal priority; "
+                         "default the console's, 10)")
     args = ap.parse_args(argv)
     try:
         levels = [int(x) for x in args.busy.split(",") if x.strip()]
@@ -199,7 +209,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.seconds > 0 or not levels or min(levels) < 0:
         ap.error("--seconds must be positive and --busy non-negative integers")
     print(json.dumps(run(args.seconds, busy_levels=levels, viser=not args.no_viser,
-                         loop_process=args.loop_process),
+                         loop_process=args.loop_process, loop_priority=args.loop_priority),
                      indent=2, allow_nan=False))
     return 0
 

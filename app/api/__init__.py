@@ -26,12 +26,14 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.routing import BaseRoute
 
-from ..control import ControlLease
+from ..control import CommandLimits, ControlLease
+from ..loop_process import RemoteConsole
 from ..runtime import CommandError, Console
 from . import routes, streams, websocket
 from .commands import COMMANDS, CommandExecutor
 from .dependencies import ApiContext
 from .jsonutil import json_safe
+from .remote import RemoteExecutor
 from .security import install_middleware
 from .websocket import TELEMETRY_HZ
 
@@ -40,14 +42,15 @@ __all__ = ["COMMANDS", "DEFAULT_HOSTS", "MAX_BODY_BYTES", "STATIC_DIR", "TELEMET
 
 STATIC_DIR = Path(__file__).resolve().parent.parent.parent / "static"
 DEFAULT_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
-MAX_BODY_BYTES = 256 * 1024
+MAX_BODY_BYTES = CommandLimits.max_message_bytes
 
 
 def create_app(console: Console, *, token: str, viser_url: str | None = None,
                allowed_origins: tuple[str, ...] = (),
                allowed_hosts: Sequence[str] = DEFAULT_HOSTS,
                lease: ControlLease | None = None,
-               command_rate_hz: float = 50.0, command_burst: int = 100,
+               command_rate_hz: float = CommandLimits.rate_hz,
+               command_burst: int = CommandLimits.burst,
                max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
     """The FastAPI app around a (started or not) :class:`Console`.
 
@@ -81,11 +84,18 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                               "(Odira et al., Robotica 2022). All /api routes need the token.",
                   version="0.2.0")
     install_middleware(app, allowed_hosts=allowed_hosts, max_body_bytes=max_body_bytes)
-    lease = lease or ControlLease(heartbeat_timeout_s=console.safety.heartbeat_timeout_s)
-    executor = CommandExecutor(console, lease=lease, rate_hz=command_rate_hz,
-                               burst=command_burst, max_message_bytes=max_body_bytes)
+    if isinstance(console, RemoteConsole):
+        executor = _remote_executor(console, lease=lease, command_rate_hz=command_rate_hz,
+                                    command_burst=command_burst,
+                                    max_body_bytes=max_body_bytes)
+    else:
+        lease = lease or ControlLease(heartbeat_timeout_s=console.safety.heartbeat_timeout_s)
+        executor = CommandExecutor(console, lease=lease, rate_hz=command_rate_hz,
+                                   burst=command_burst, max_message_bytes=max_body_bytes)
     app.state.api = ApiContext(console=console, executor=executor, token=token,
-                               viser_url=viser_url, allowed_origins=tuple(allowed_origins))
+                               viser_url=viser_url, allowed_origins=tuple(allowed_origins),
+                               presence_port=console.presence_port
+                               if isinstance(console, RemoteConsole) else None)
     app.state.static_dir = STATIC_DIR
 
     app.add_exception_handler(CommandError, _command_error)
@@ -96,6 +106,23 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                    websocket.router):
         app.include_router(router)
     return app
+
+
+def _remote_executor(console: RemoteConsole, *, lease: ControlLease | None,
+                     command_rate_hz: float, command_burst: int,
+                     max_body_bytes: int) -> RemoteExecutor:
+    """The executor of a console in the loop process, whose lease and limits are there
+    (``LoopProcessSpec.commands``): other ones asked of ``create_app`` are an error."""
+    limits = console.spec.commands
+    if lease is not None:
+        raise ValueError("lease: a console in the loop process keeps its control lease "
+                         "there; it cannot take one from create_app")
+    if (command_rate_hz, command_burst, max_body_bytes) != (
+            limits.rate_hz, limits.burst, limits.max_message_bytes):
+        raise ValueError(f"command_rate_hz, command_burst, max_body_bytes: a console in the "
+                         f"loop process limits commands there ({limits}); set "
+                         f"LoopProcessSpec.commands instead")
+    return RemoteExecutor(console)
 
 
 async def _command_error(_: Request, exc: CommandError) -> JSONResponse:

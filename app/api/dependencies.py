@@ -24,6 +24,7 @@ class ApiContext:
     token: str
     viser_url: str | None = None
     allowed_origins: tuple[str, ...] = ()
+    presence_port: int | None = None  # the loop process's presence socket (None: /ws only)
     ws_ids: itertools.count = field(default_factory=lambda: itertools.count(1))
 
 

@@ -83,6 +83,9 @@ def get_info(ctx: Context) -> dict:
     return {
         "cameras": {c: {"width": w, "height": h} for c, (w, h) in console.size_px.items()},
         "viser_url": ctx.viser_url,
+        # The loop process's own presence socket (app.presence_socket), when it has one:
+        # the page's heartbeat worker connects there instead of to /ws.
+        "presence_port": ctx.presence_port,
         "calibration": {c: {"residual_rms_px": cc.residual_rms_px,
                             "n_inliers": cc.n_inliers} for c, cc in cal.cameras.items()},
         "F_left_right": None if cal.F_left_right is None else cal.F_left_right.tolist(),

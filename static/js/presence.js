@@ -28,10 +28,15 @@ function post(msg) {
   if (worker) worker.postMessage(msg);
 }
 
+/** Where the heartbeats go: the loop process's own presence socket when the console has
+ * one (`--loop-process`: `presence_port` in /api/info, so that the web server is not in the
+ * heartbeats' path), else the web server's /ws with role=presence. */
 function presenceUrl() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  return `${proto}//${location.host}/ws?token=${encodeURIComponent(S.token)}` +
-         `&client=${encodeURIComponent(S.clientId)}&role=presence`;
+  const auth = `token=${encodeURIComponent(S.token)}&client=${encodeURIComponent(S.clientId)}`;
+  const port = S.info && S.info.presence_port;
+  if (port) return `${proto}//${location.hostname}:${port}/presence?${auth}`;
+  return `${proto}//${location.host}/ws?${auth}&role=presence`;
 }
 
 /** Start (or, with a new token, restart the connection of) the presence worker. */
@@ -96,6 +101,7 @@ function onWorkerMessage(m) {
     hb.maxGapMs = m.maxGapMs;
     hb.longGaps = m.longGaps;
     hb.socket = m.socket;
+    hb.endpoint = m.endpoint;
     hb.fireSent = m.fireSent;
     hb.statsAt = performance.now();
     if (m.socket !== "open" && fireWanted()) releaseFire();

@@ -6,8 +6,9 @@
  * fire condition holds: the servo loop decides, the page only asks).
  *
  * Rules:
- *  1. Own connection: the worker opens its own WebSocket
- *     /ws?token=…&client=<the page's client id>&role=presence and sends
+ *  1. Own connection: the worker opens its own WebSocket (the URL the page gives it:
+ *     /ws?token=…&client=<the page's client id>&role=presence, or the loop process's
+ *     presence socket, ws://<host>:<presence_port>/presence?token=…&client=…) and sends
  *     {"type": "heartbeat", "fire": bool, "id": "hb-N"} every 100 ms from its own timer
  *     (worker timers are not delayed by the page's rendering or layout). It reconnects with
  *     a backoff (250 ms doubling to 2 s) when the socket closes.
@@ -27,7 +28,8 @@
  *     none once the server knows the role); only replies to heartbeats are read.
  *
  * Messages to the page: {type: "stats", …} after every heartbeat sent or reply received
- * (sent, refused, lastError, lastGapMs, maxGapMs, longGaps, socket, fireSent) and
+ * (sent, refused, lastError, lastGapMs, maxGapMs, longGaps, socket, endpoint: the socket's
+ * URL without its query, fireSent) and
  * {type: "fireEnded", reason} when rule 4 or 5 ended a press; {type: "gapReport", n, p50, p99,
  * max} (ms, the gaps between the heartbeats it sent) when the page asks.
  */
@@ -59,7 +61,8 @@ function postStats() {
   postMessage({ type: "stats", sent: stats.sent, refused: stats.refused,
                 lastError: stats.lastError, lastGapMs: stats.lastGapMs,
                 maxGapMs: stats.maxGapMs, longGaps: stats.longGaps.slice(),
-                socket: stats.socket, fireSent, fireWanted });
+                socket: stats.socket, endpoint: url ? url.split("?")[0] : null,
+                fireSent, fireWanted });
 }
 
 function endPress(reason) {

@@ -47,7 +47,8 @@ export const S = {
   fire: { pointer: false, key: false }, // hold-to-fire inputs currently held
   // Presence (fed by the worker's stats, see presence.js)
   hb: { sent: 0, refused: 0, lastError: null, lastGapMs: null, maxGapMs: 0, longGaps: [],
-        socket: "connecting", fireSent: false, statsAt: 0, worker: "starting" },
+        socket: "connecting", endpoint: null, fireSent: false, statsAt: 0,
+        worker: "starting" },
   zoneMode: false,    // drawing a no-fire zone
   zoneDraft: null,    // {camera, points}
   zoneClosing: false, // its POST is on the way
