@@ -56,6 +56,24 @@ def hide_page(page) -> None:
     }""")
 
 
+def heartbeats_stopped(page, quiet_s: float = 0.35, timeout_s: float = 3.0) -> int:
+    """The presence worker's count of heartbeats sent, once it has not risen for ``quiet_s``
+    (3.5 heartbeat periods): a hidden page's worker sends one ``fire=false`` and then none.
+    (Read at once after hiding, the count lags: the worker tells the page asynchronously,
+    and a regular heartbeat may leave before it reads the hiding message.)"""
+    t_end = time.monotonic() + timeout_s
+    last = page.evaluate("window.consoleDebug.state().heartbeats.sent")
+    since = time.monotonic()
+    while time.monotonic() - since < quiet_s:
+        assert time.monotonic() < t_end, \
+            f"heartbeats still sent {timeout_s:.0f} s after the page was hidden"
+        time.sleep(0.05)
+        n = page.evaluate("window.consoleDebug.state().heartbeats.sent")
+        if n != last:
+            last, since = n, time.monotonic()
+    return last
+
+
 def show_page(page) -> None:
     page.evaluate("""() => {
         Object.defineProperty(document, 'visibilityState', {value: 'visible',
@@ -203,7 +221,7 @@ def test_hidden_page_still_reaches_a_standby_target(page, server: ConsoleServer)
     hide_page(page)
     st = server.get("/api/state")
     far = dist(uv(st["spots"]["left"]), goal) if st["spots"]["left"] else None
-    sent = page.evaluate("window.consoleDebug.state().heartbeats.sent")
+    sent = heartbeats_stopped(page)
 
     def reached():
         s = server.get("/api/state")
@@ -220,7 +238,7 @@ def test_hidden_page_still_reaches_a_standby_target(page, server: ConsoleServer)
     print(f"hidden page: target reached ({far} px away when hidden)")
     assert far is None or far > 1.0, "the target was reached before the page was hidden"
     assert st["laser"] == "standby"
-    assert page.evaluate("window.consoleDebug.state().heartbeats.sent") <= sent + 1, \
+    assert page.evaluate("window.consoleDebug.state().heartbeats.sent") == sent, \
         "no heartbeats while the page is hidden"
     # The click's command lease lasts 2 s; after it, a hidden page holds no lease.
     wait_until(lambda: server.get("/api/state")["control"]["holder"] is None, 3.0,
