@@ -155,6 +155,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     if args.loop_watchdog_ms is not None and not (
             math.isfinite(args.loop_watchdog_ms) and args.loop_watchdog_ms >= 2 * args.period_ms):
         ap.error("--loop-watchdog-ms must be at least two periods")
+    if args.presence_port and not args.loop_process:
+        ap.error("--presence-port is for --loop-process (the in-process console takes the "
+                 "heartbeats on /ws)")
+    if args.presence_port and args.presence_port in (args.port, args.viser_port):
+        ap.error("--presence-port must differ from --port and --viser-port")
     if args.specular and args.bench != "sim":
         ap.error("--specular is for --bench sim (a bench file sets [sim] specular)")
     if args.tissue_motion != "none" and args.bench != "sim":

@@ -141,7 +141,8 @@ class LoopProcessSpec:
         :func:`servo.assemble.sim_bench`: specular, tissue_motion, ...).
     fifo_priority : the ``SCHED_FIFO`` priority to ask for (1-99); 0 asks for none.
     commands : the per-client rate limits and the message size limit of the command
-        executor, which runs in the child with the control lease (see :class:`RemoteExecutor`).
+        executor, which runs in the child with the control lease (see
+        :class:`app.api.remote.RemoteExecutor`).
     presence : the child's own presence WebSocket (:mod:`app.presence_socket`); None: none
         (heartbeats then come only through the web process).
     """
@@ -287,7 +288,8 @@ def _child_main(conn, shared, spec: LoopProcessSpec) -> None:
 def _executor(console, spec: LoopProcessSpec):
     """The command executor of the loop process: rate limits, the control lease, audit. It
     is here, not in the web process, so that the presence socket's heartbeats and the web
-    side's commands meet one lease without crossing the pipe (:class:`RemoteExecutor`)."""
+    side's commands meet one lease without crossing the pipe
+    (:class:`app.api.remote.RemoteExecutor`)."""
     from .api.commands import CommandExecutor
     from .control import ControlLease
 

@@ -63,6 +63,7 @@ class PresenceSocketSpec:
     allowed_origins : more ``Origin`` values accepted.
     port : the port to listen on (0: any free one; the one taken is reported).
     max_message_bytes : larger messages close the socket (1009).
+    max_clients : sockets open at once (each has a thread); more are refused with 503.
     """
 
     host: str
@@ -72,6 +73,7 @@ class PresenceSocketSpec:
     allowed_origins: tuple[str, ...] = ()
     port: int = 0
     max_message_bytes: int = 4096
+    max_clients: int = 16
 
 
 def _hostname(value: str) -> str:
@@ -93,6 +95,8 @@ class PresenceSocket:
     def __init__(self, executor: CommandExecutor, spec: PresenceSocketSpec) -> None:
         self.executor = executor
         self.spec = spec
+        self._open = 0  # sockets being handled
+        self._open_lock = threading.Lock()
         self._server = serve(self._handle, spec.host, spec.port,
                              process_request=self._check, compression=None,
                              max_size=spec.max_message_bytes, server_header=None)
@@ -152,6 +156,10 @@ class PresenceSocket:
             check_client_id(query.get("client", ""))
         except ValueError as exc:
             return connection.respond(http.HTTPStatus.BAD_REQUEST, f"?client=: {exc}\n")
+        if self._open >= self.spec.max_clients:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"too many presence sockets open (limit "
+                                      f"{self.spec.max_clients})\n")
         return None
 
     # -- an open socket ------------------------------------------------------------------------
@@ -160,6 +168,8 @@ class PresenceSocket:
         from .api.jsonutil import json_default
 
         client = parse_qs(urlsplit(ws.request.path).query)["client"][-1]
+        with self._open_lock:
+            self._open += 1
         try:
             while True:
                 raw = ws.recv()
@@ -175,6 +185,8 @@ class PresenceSocket:
         except Exception:
             log.exception("presence socket of %s failed", client)
         finally:
+            with self._open_lock:
+                self._open -= 1
             # The page (or its worker) is gone: do not wait for the heartbeat timeout.
             try:
                 release_control(self.executor.console, self.executor.lease, client)

@@ -125,6 +125,9 @@ def test_soak_prints_strict_json():
     (["--period-ms", "nan"], "--period-ms"),
     (["--loop-priority", "100"], "--loop-priority"),
     (["--loop-watchdog-ms", "3"], "--loop-watchdog-ms"),
+    (["--presence-port", "9001"], "--presence-port is for --loop-process"),
+    (["--loop-process", "--presence-port", "8000"], "--presence-port must differ"),
+    (["--loop-process", "--presence-port", "70000"], "--presence-port must be a port"),
 ])
 def test_console_refuses_bad_recording_and_dose_options(argv, words, capsys):
     from app.__main__ import parse_args

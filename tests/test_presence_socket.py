@@ -109,7 +109,36 @@ def test_heartbeats_only(rc):
         with pytest.raises(ConnectionClosed) as exc:
             ws.recv(timeout=5.0)
         assert exc.value.rcvd.code == 1003
+    with connect(_url(rc), origin=PAGE_ORIGIN) as ws:
+        ws.send(json.dumps({"type": "heartbeat", "fire": False, "pad": "x" * 5000}))
+        with pytest.raises(ConnectionClosed) as exc:
+            ws.recv(timeout=5.0)
+        assert exc.value.rcvd.code == 1009  # message too big
     assert rc.state()["laser"] == "standby"
+
+
+def test_a_bounded_number_of_sockets(rc):
+    limit = rc.spec.presence.max_clients
+    socks = [connect(_url(rc, client=f"page-{i}"), origin=PAGE_ORIGIN) for i in range(limit)]
+    try:
+        wait_for(lambda: _refused_status(rc) == 503, timeout_s=5.0, what="the limit refuses")
+        with pytest.raises(InvalidStatus) as exc:
+            connect(_url(rc, client="page-one-more"), origin=PAGE_ORIGIN, open_timeout=5.0)
+        assert b"too many presence sockets" in bytes(exc.value.response.body)
+    finally:
+        for ws in socks:
+            ws.close()
+    # Closed sockets free their places.
+    wait_for(lambda: _refused_status(rc) is None, timeout_s=5.0, what="a place again")
+
+
+def _refused_status(rc) -> int | None:
+    """The status a new presence socket is refused with now (None: it opens)."""
+    try:
+        connect(_url(rc, client="page-probe"), origin=PAGE_ORIGIN, open_timeout=5.0).close()
+    except InvalidStatus as exc:
+        return exc.response.status_code
+    return None
 
 
 def test_one_lease_for_the_presence_socket_and_the_web_side(rc, api):
