@@ -344,7 +344,8 @@ def _serve(conn, console, records: deque, executor) -> None:
                 pass  # the parent is gone: the receive side ends
 
     executor_calls = {"execute": executor.execute, "control_json": executor.lease.to_json,
-                      "release_lease": executor.lease.release}
+                      "release_lease": executor.lease.release,
+                      "telemetry_parts": executor.telemetry_parts}
 
     def run(call_id: int, name: str, args: tuple, kwargs: dict) -> None:
         try:
@@ -417,6 +418,7 @@ class RemoteConsole:
         self.presence_port: int | None = None  # the child's presence socket, when it has one
         self.watchdog_s = watchdog_s
         self.max_step_gap_s = 0.0  # the longest time without a step the watcher saw
+        self.calls = 0  # calls made to the child (each a round trip on the pipe)
         # The recent records, streamed by the child (see _serve): the same window as the
         # child's own history.
         self._history: deque[Telemetry] = deque(
@@ -534,6 +536,7 @@ class RemoteConsole:
         if self._dead is not None:
             raise CommandError(503, self._dead)
         call_id = next(self._ids)
+        self.calls = call_id
         fut: Future = Future()
         with self._lock:
             self._pending[call_id] = fut
@@ -603,7 +606,7 @@ class RemoteConsole:
         return {"pid": self.pid, "priority": self.priority, "alive": self._dead is None,
                 "step_age_ms": round(age_s * 1e3, 2), "steps": int(self._shared[2]),
                 "watchdog_ms": round(self.watchdog_s * 1e3, 1),
-                "max_step_gap_ms": round(self.max_step_gap_s * 1e3, 1),
+                "max_step_gap_ms": round(self.max_step_gap_s * 1e3, 1), "calls": self.calls,
                 "laser_output": self.laser_output(), "problem": self._dead}
 
     def _fault_json(self) -> dict:
@@ -673,6 +676,21 @@ class RemoteConsole:
                 if self._dead is None:
                     raise
         return {"holder": None, "expires_in_s": None, "paused": False}
+
+    def telemetry_parts(self) -> tuple[Telemetry | None, dict, dict]:
+        """The last record, the live status and the lease, in one call
+        (:meth:`app.api.commands.CommandExecutor.telemetry_parts`); after the loop process
+        died, what :meth:`last_telemetry`, :meth:`live_status` and :meth:`control_json`
+        answer then."""
+        if self._dead is None:
+            try:
+                parts = self._call("telemetry_parts")
+                self._seen["last_telemetry"], self._seen["live_status"] = parts[:2]
+                return parts
+            except CommandError:
+                if self._dead is None:
+                    raise
+        return self.last_telemetry(), self.live_status(), self.control_json()
 
     def release_lease(self, client: str) -> bool:
         """``client`` gives up the lease (True if it held it)."""

@@ -157,6 +157,32 @@ def test_api_over_the_loop_process_then_a_killed_loop(rc):
         assert r.status_code == 503
 
 
+def test_a_page_costs_one_call_per_telemetry_message_and_per_frame(rc):
+    """Each call to the loop process is a round trip with 4-6 thread wake-ups: a telemetry
+    message (40 Hz per socket) is one call, and an MJPEG frame one (not three and two)."""
+    from app.api.websocket import TELEMETRY_HZ
+
+    app = create_app(rc, token=TOKEN, allowed_hosts=["testserver"])
+    with TestClient(app) as client, client.websocket_connect(
+            f"/ws?token={TOKEN}&client=page-calls") as ws:
+        ws.receive_json()
+        n0, t0 = rc.calls, time.monotonic()
+        got = sum(ws.receive_json()["type"] == "telemetry" for _ in range(40))
+        per_message = (rc.calls - n0) / got
+        dt = time.monotonic() - t0
+    assert got == 40 and per_message < 1.3, f"{per_message:.2f} calls per telemetry message"
+    assert (rc.calls - n0) / dt < 1.3 * TELEMETRY_HZ
+    assert rc.process_json()["calls"] == rc.calls
+    with TestClient(app) as client, client.stream(
+            "GET", f"/api/stream/left?token={TOKEN}") as r:
+        n0, frames = rc.calls, 0
+        for chunk in r.iter_bytes():
+            frames += chunk.count(b"--frame")
+            if frames >= 20:
+                break
+    assert (rc.calls - n0) / frames < 1.3, f"{(rc.calls - n0) / frames:.2f} calls per frame"
+
+
 def test_a_hung_loop_is_killed_and_the_laser_output_drops(rc):
     with _Presence(rc):
         rc.set_target("left", 330.0, 250.0)

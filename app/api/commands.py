@@ -163,6 +163,12 @@ class CommandExecutor:
         self._limiter = RateLimiter(rate_hz, burst)
         self._last_heartbeat: dict[str, tuple[bool, int]] = {}
 
+    def telemetry_parts(self) -> tuple[Any, dict, dict]:
+        """What a telemetry message of ``/ws`` is made of, read together: the last loop
+        record (None before the first step), the console's live status and the lease."""
+        return (self.console.last_telemetry(), self.console.live_status(),
+                self.lease.to_json())
+
     def state(self) -> dict:
         """``GET /api/state``: the console's snapshot and the control lease."""
         out = self.console.state()

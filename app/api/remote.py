@@ -47,6 +47,11 @@ class RemoteExecutor(CommandExecutor):
         super().__init__(console, lease=RemoteLease(console), rate_hz=limits.rate_hz,
                          burst=limits.burst, max_message_bytes=limits.max_message_bytes)
 
+    def telemetry_parts(self) -> tuple[Any, dict, dict]:
+        # One call instead of three: each is a round trip to the loop process (4-6 thread
+        # wake-ups), and /ws asks 40 times a second per page.
+        return self.console.telemetry_parts()
+
     def execute(self, name: str, client: str, body: BaseModel | None, *,
                 received_s: float | None = None) -> Any:
         return self.console.execute_command(name, client, body, received_s=received_s)

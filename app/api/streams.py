@@ -132,13 +132,21 @@ def get_stream(camera: str, ctx: Context) -> StreamingResponse:
 
     def frames() -> Iterator[bytes]:
         seq = 0
-        while console.running:
+        if not console.running:
+            return
+        while True:
             try:
-                seq, data = console.wait_jpeg(cam, seq)
+                new_seq, data = console.wait_jpeg(cam, seq)
             except CommandError:  # shutting down, or the loop process is gone
                 return
-            if data is None:
+            # No new frame within the wait (or the encoder stopped): the console stopped?
+            # (Asked only then: with --loop-process each question is a call to the loop
+            # process, and the frames come 30 times a second per stream.)
+            if data is None or new_seq == seq:
+                if not console.running:
+                    return
                 continue
+            seq = new_seq
             yield (b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
                    + str(len(data)).encode() + b"\r\n\r\n" + data + b"\r\n")
 

@@ -49,15 +49,11 @@ ROLES: tuple[str, ...] = get_args(Role)
 router = APIRouter()
 
 
-def _telemetry_message(ctx: ApiContext, client: str) -> dict | None:
-    """The telemetry message of the last loop step (None before the first)."""
-    console = ctx.console
-    tel = console.last_telemetry()
-    if tel is None:
-        return None
+def _telemetry_message(tel, status: dict, control: dict, client: str) -> dict:
+    """The telemetry message of loop record ``tel``, with the console's live status and
+    the control lease read with it."""
     msg = tel.to_json()
-    msg.update(type="telemetry", **console.live_status(),
-               control=ctx.executor.lease.to_json(), client=client)
+    msg.update(type="telemetry", **status, control=control, client=client)
     return msg
 
 
@@ -70,20 +66,21 @@ async def _push_telemetry(ws: WebSocket, ctx: ApiContext, client: str, sent: lis
     last_t = None
     failures = 0
     while True:
-        tel = ctx.console.last_telemetry()
-        if tel is not None and tel.t_s != last_t:
-            last_t = tel.t_s
-            try:
-                text = json.dumps(_telemetry_message(ctx, client), allow_nan=False,
-                                  default=json_default)
-            except Exception:
-                failures += 1
-                if failures in (1, 10) or failures % 1000 == 0:  # say it, do not flood
-                    log.exception("telemetry message for %s failed (%d so far)", client,
-                                  failures)
-            else:
-                await ws.send_text(text)
-                sent[0] += 1
+        text = None
+        try:
+            tel, status, control = ctx.executor.telemetry_parts()
+            if tel is not None and tel.t_s != last_t:
+                last_t = tel.t_s
+                text = json.dumps(_telemetry_message(tel, status, control, client),
+                                  allow_nan=False, default=json_default)
+        except Exception:
+            failures += 1
+            if failures in (1, 10) or failures % 1000 == 0:  # say it, do not flood
+                log.exception("telemetry message for %s failed (%d so far)", client,
+                              failures)
+        if text is not None:
+            await ws.send_text(text)
+            sent[0] += 1
         await asyncio.sleep(period)
 
 
