@@ -726,6 +726,47 @@ def press_fire_button(page) -> None:
     page.mouse.down()
 
 
+def fire_on_target(page, server: ConsoleServer) -> None:
+    """Arm, converge on the target, press and hold HOLD TO FIRE: until the server and the
+    page's indicator both say the laser is emitting."""
+    page.get_by_test_id("arm-button").click()
+    wait_indicator(page, "ready")
+    converge_on_target(page, server)
+    press_fire_button(page)
+    wait_laser(server, "emitting", 3.0)
+    wait_indicator(page, "emitting")
+
+
+def terminate_worker_to_standby(page, server: ConsoleServer, who: str = "") -> float:
+    """Terminate the page's presence worker while emitting; the seconds until the server
+    says STANDBY (asserted under 0.3 s)."""
+    t0 = time.monotonic()
+    assert page.evaluate("window.consoleDebug.terminatePresenceWorker()") is True
+    wait_until(lambda: server.get("/api/state")["laser"] == "standby", 1.0,
+               interval_s=0.02, what="laser standby after the presence worker stopped")
+    dt = time.monotonic() - t0
+    print(f"{who}presence worker terminated while emitting -> standby in {dt * 1e3:.0f} ms")
+    assert dt < 0.3, f"standby {dt * 1e3:.0f} ms after the worker stopped"
+    return dt
+
+
+def close_page_to_standby(page, server: ConsoleServer, who: str = "") -> dict:
+    """Close the page while it holds the fire button: STANDBY within :data:`RELEASE_S`, then
+    the lease released and the servo stopped; returns that state."""
+    t0 = time.monotonic()
+    page.close()  # still holding the button
+    wait_until(lambda: server.get("/api/state")["laser"] == "standby", RELEASE_S,
+               interval_s=0.04, what="laser standby after the page closed")
+    dt = time.monotonic() - t0
+    print(f"{who}page closed while emitting -> standby in {dt * 1e3:.0f} ms")
+    assert dt < RELEASE_S
+    # The lease went with the page, and the motion started under its presence stopped.
+    st = wait_until(lambda: (s := server.get("/api/state"))["control"]["holder"] is None
+                    and not s["enabled"] and s, 2.0, what="lease released and servo stopped")
+    assert st["laser"] == "standby" and st["pending_goals"] == 0
+    return st
+
+
 @xfail_on_loop_overrun
 def test_arm_hold_to_fire_release_disarm(page, server: ConsoleServer, artifacts_dir):
     ind = page.get_by_test_id("laser-indicator")
@@ -798,27 +839,11 @@ def test_arm_hold_to_fire_release_disarm(page, server: ConsoleServer, artifacts_
 @xfail_on_loop_overrun
 def test_closing_the_page_while_emitting_drops_to_standby(page, server: ConsoleServer,
                                                           artifacts_dir):
-    page.get_by_test_id("arm-button").click()
-    wait_indicator(page, "ready")
-    converge_on_target(page, server)
-    press_fire_button(page)
-    wait_laser(server, "emitting", 3.0)
-    wait_indicator(page, "emitting")
+    fire_on_target(page, server)
     save_screenshot(page, artifacts_dir / "test_closing_the_page_while_emitting.png")
     holder = page_client(page)
     assert server.get("/api/state")["control"]["holder"] == holder
-
-    t0 = time.monotonic()
-    page.close()  # still holding the button
-    wait_until(lambda: server.get("/api/state")["laser"] == "standby", RELEASE_S,
-               interval_s=0.04, what="laser standby after the page closed")
-    dt = time.monotonic() - t0
-    print(f"page closed while emitting -> standby in {dt * 1e3:.0f} ms")
-    assert dt < RELEASE_S
-    # The lease went with the page, and the motion started under its presence stopped.
-    st = wait_until(lambda: (s := server.get("/api/state"))["control"]["holder"] is None
-                    and not s["enabled"] and s, 2.0, what="lease released and servo stopped")
-    assert st["laser"] == "standby" and st["pending_goals"] == 0
+    close_page_to_standby(page, server)
 
 
 @xfail_on_loop_overrun

@@ -6,7 +6,6 @@ rules hold there as they do in one process (issue 11).
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import pytest
@@ -18,14 +17,7 @@ from .conftest import (
     pause_default_console,
     running_console,
 )
-from .test_console_e2e import (
-    RELEASE_S,
-    converge_on_target,
-    press_fire_button,
-    wait_indicator,
-    wait_laser,
-    wait_until,
-)
+from .test_console_e2e import close_page_to_standby, fire_on_target, terminate_worker_to_standby
 
 pytestmark = pytest.mark.e2e
 
@@ -62,35 +54,11 @@ def test_heartbeats_go_to_the_loop_process_and_a_stopped_worker_stops_emission(
     assert st["control"]["holder"] == page_client(page)
     assert server.get("/api/presence")["n"] > 0
 
-    page.get_by_test_id("arm-button").click()
-    wait_indicator(page, "ready")
-    converge_on_target(page, server)
-    press_fire_button(page)
-    wait_laser(server, "emitting", 3.0)
-    wait_indicator(page, "emitting")
-    t0 = time.monotonic()
-    assert page.evaluate("window.consoleDebug.terminatePresenceWorker()") is True
-    wait_until(lambda: server.get("/api/state")["laser"] == "standby", 1.0,
-               interval_s=0.02, what="laser standby after the presence worker stopped")
-    dt = time.monotonic() - t0
-    print(f"loop process: presence worker terminated while emitting -> standby in "
-          f"{dt * 1e3:.0f} ms")
-    assert dt < 0.3, f"standby {dt * 1e3:.0f} ms after the worker stopped"
+    fire_on_target(page, server)
+    terminate_worker_to_standby(page, server, "loop process: ")
     page.mouse.up()
 
 
 def test_closing_the_page_while_emitting_drops_to_standby(page, server: ConsoleServer):
-    page.get_by_test_id("arm-button").click()
-    wait_indicator(page, "ready")
-    converge_on_target(page, server)
-    press_fire_button(page)
-    wait_laser(server, "emitting", 3.0)
-    t0 = time.monotonic()
-    page.close()  # still holding the button
-    wait_until(lambda: server.get("/api/state")["laser"] == "standby", RELEASE_S,
-               interval_s=0.04, what="laser standby after the page closed")
-    dt = time.monotonic() - t0
-    print(f"loop process: page closed while emitting -> standby in {dt * 1e3:.0f} ms")
-    st = wait_until(lambda: (s := server.get("/api/state"))["control"]["holder"] is None
-                    and not s["enabled"] and s, 2.0, what="lease released and servo stopped")
-    assert st["laser"] == "standby" and st["pending_goals"] == 0
+    fire_on_target(page, server)
+    close_page_to_standby(page, server, "loop process: ")

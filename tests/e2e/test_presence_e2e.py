@@ -24,10 +24,9 @@ from .test_console_e2e import (
     click_image,
     converge_on_target,
     dist,
-    press_fire_button,
+    fire_on_target,
+    terminate_worker_to_standby,
     uv,
-    wait_indicator,
-    wait_laser,
     wait_until,
 )
 
@@ -250,19 +249,8 @@ def test_hidden_page_still_reaches_a_standby_target(page, server: ConsoleServer)
 
 @xfail_on_loop_overrun
 def test_worker_terminated_while_emitting_drops_to_standby(page, server: ConsoleServer):
-    page.get_by_test_id("arm-button").click()
-    wait_indicator(page, "ready")
-    converge_on_target(page, server)
-    press_fire_button(page)
-    wait_laser(server, "emitting", 3.0)
-    wait_indicator(page, "emitting")
-    t0 = time.monotonic()
-    assert page.evaluate("window.consoleDebug.terminatePresenceWorker()") is True
-    wait_until(lambda: server.get("/api/state")["laser"] == "standby", 1.0,
-               interval_s=0.02, what="laser standby after the presence worker stopped")
-    dt = time.monotonic() - t0
-    print(f"presence worker terminated while emitting -> standby in {dt * 1e3:.0f} ms")
-    assert dt < 0.3, f"standby {dt * 1e3:.0f} ms after the worker stopped"
+    fire_on_target(page, server)
+    terminate_worker_to_standby(page, server)
     page.mouse.up()
     health = page.get_by_test_id("heartbeat-health")
     page.wait_for_function(
