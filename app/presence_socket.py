@@ -31,16 +31,15 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 from urllib.parse import parse_qs, urlsplit
 
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import Request, Response, ServerConnection, serve
 
+from .api.commands import CommandExecutor, release_control
+from .api.jsonutil import json_default
+from .api.security import token_from, token_matches
 from .control import check_client_id
-
-if TYPE_CHECKING:
-    from .api.commands import CommandExecutor
 
 __all__ = ["PATH", "PresenceSocket", "PresenceSocketSpec"]
 
@@ -143,8 +142,6 @@ class PresenceSocket:
             return connection.respond(http.HTTPStatus.BAD_REQUEST, "Host not allowed\n")
         if len(origins) > 1 or not self._origin_allowed(origins[0] if origins else None):
             return connection.respond(http.HTTPStatus.FORBIDDEN, "origin not allowed\n")
-        from .api.security import token_from, token_matches
-
         auth = request.headers.get_all("Authorization")
         presented = token_from({"authorization": auth[0]} if len(auth) == 1 else {}, query)
         if not presented:
@@ -164,9 +161,6 @@ class PresenceSocket:
 
     # -- an open socket ------------------------------------------------------------------------
     def _handle(self, ws: ServerConnection) -> None:
-        from .api.commands import release_control
-        from .api.jsonutil import json_default
-
         client = parse_qs(urlsplit(ws.request.path).query)["client"][-1]
         with self._open_lock:
             self._open += 1

@@ -84,7 +84,8 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                               "(Odira et al., Robotica 2022). All /api routes need the token.",
                   version="0.2.0")
     install_middleware(app, allowed_hosts=allowed_hosts, max_body_bytes=max_body_bytes)
-    if isinstance(console, RemoteConsole):
+    remote = isinstance(console, RemoteConsole)
+    if remote:
         executor = _remote_executor(console, lease=lease, command_rate_hz=command_rate_hz,
                                     command_burst=command_burst,
                                     max_body_bytes=max_body_bytes)
@@ -94,8 +95,7 @@ def create_app(console: Console, *, token: str, viser_url: str | None = None,
                                    burst=command_burst, max_message_bytes=max_body_bytes)
     app.state.api = ApiContext(console=console, executor=executor, token=token,
                                viser_url=viser_url, allowed_origins=tuple(allowed_origins),
-                               presence_port=console.presence_port
-                               if isinstance(console, RemoteConsole) else None)
+                               presence_port=console.presence_port if remote else None)
     app.state.static_dir = STATIC_DIR
 
     app.add_exception_handler(CommandError, _command_error)
